@@ -1,0 +1,33 @@
+# The full CSA chain on the goal-randomised Lunar Lander (the embedded default task).
+#   python -m csa_lightning fit --config conf/lander.yaml        (what `make demo` runs)
+# Stages run in order; a stage whose checkpoint exists is reused when `reuse: true`
+# (`--force teacher,forward` retrains). One seed fixes collection, training and evaluation.
+seed: 0
+run_dir: runs/lander
+data:                          # -> csa_lightning.datamodules.collect(...)
+  path: data/lander
+  env: lander
+  expert: heuristic            # the re-targeted gymnasium heuristic (300/300 landings)
+  num_transitions: 200000      # paper sec. 4.2: 200K transitions per simulated task
+  num_envs: 16
+stages:
+  teacher:                     # artefact: {run_dir}/teacher/checkpoints/last.ckpt
+    config: conf/lander/teacher.yaml
+    reuse: true
+  forward:                     # artefact: {run_dir}/forward/checkpoints/last.ckpt
+    config: conf/lander/forward.yaml
+    reuse: true
+  student:                     # artefact: {run_dir}/student/checkpoints/best.ckpt (best rollout success)
+    config: conf/lander/student.yaml
+    reuse: false
+    args:
+      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
+      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
+evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
+  pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
+  copilots: [none, csa, csa-joint]
+  alphas: [0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0]
+  seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10`)
+  episodes_per_seed: 30
+  selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
+  out_dir: "{run_dir}/eval"

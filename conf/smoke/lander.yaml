@@ -1,0 +1,37 @@
+# The lander chain at toy size (~3 minutes on 2 CPU cores): for trying things and for the tests.
+#   python -m csa_lightning fit --config conf/smoke/lander.yaml
+# Same stage configs as conf/lander.yaml; only sizes are overridden here.
+seed: 0
+run_dir: runs/smoke/lander
+data:
+  path: data/smoke/lander
+  env: lander
+  expert: heuristic
+  num_transitions: 20000
+  num_envs: 8
+stages:
+  teacher:
+    config: conf/lander/teacher.yaml
+    reuse: true
+    args: [--trainer.max_steps=1000, --data.batch_size=1024, --trainer.check_val_every_n_epoch=20]
+  forward:
+    config: conf/lander/forward.yaml
+    reuse: true
+    args: [--trainer.max_steps=300, --data.batch_size=1024, --trainer.check_val_every_n_epoch=20]
+  student:
+    config: conf/lander/student.yaml
+    reuse: false
+    args:
+      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
+      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
+      - --trainer.max_steps=600
+      - --data.batch_size=1024
+      - --trainer.check_val_every_n_epoch=100
+evaluate:
+  pilots: {noisy: 0.30}
+  copilots: [none, csa, csa-joint]
+  alphas: [0.4, 0.6, 0.8]
+  seeds: 1
+  episodes_per_seed: 10
+  selection_seeds: 1
+  out_dir: "{run_dir}/eval"

@@ -1,0 +1,3 @@
+from csa_lightning.cli import main
+
+main()

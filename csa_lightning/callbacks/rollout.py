@@ -1,0 +1,126 @@
+"""Roll the surrogate pilots with the copilot being trained, over an alpha sweep, and log it.
+
+Runs on rank zero at every validation (the trainer's `check_val_every_n_epoch` sets how often, so
+the checkpoint monitor always sees a fresh score); the score used to pick the best
+checkpoint (`charts/rollout_success`: mean over pilots of the success at each pilot's best alpha,
+for CSA) is broadcast so that every rank's ModelCheckpoint sees it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from csa_lightning.envs import make_batched_env
+from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
+from csa_lightning.experts import make_expert
+from csa_lightning.pilots import make_pilot
+
+SCORE = "charts/rollout_success"
+
+
+class RolloutCallback(Callback):
+    def __init__(
+        self,
+        env: str = "lander",
+        expert: str = "heuristic",
+        pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: the paper's lander eps
+        alphas: Sequence[float] = (0.2, 0.4, 0.6, 0.8),
+        episodes: int = 20,
+        joint: Sequence[bool] = (False, True),
+        seed: int = 0,
+        env_kwargs: dict[str, Any] | None = None,
+        expert_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.env_name, self.expert_name = env, expert
+        self.pilots = dict(pilots if pilots is not None else {"noisy": 0.30, "laggy": 0.85, "noised": 0.45, "slow": 0.47})
+        self.alphas = [float(a) for a in alphas]
+        self.episodes = episodes
+        self.joint = list(joint)
+        self.seed = seed
+        self.env_kwargs, self.expert_kwargs = dict(env_kwargs or {}), dict(expert_kwargs or {})
+        self._env = None
+        self._expert = None
+        self._surrogate: dict[str, dict[str, float]] = {}
+
+    def _setup(self) -> None:
+        if self._env is None:
+            self._env = make_batched_env(self.env_name, self.episodes, **self.env_kwargs)
+            self._expert = make_expert(self.expert_name, self.env_name, **self.expert_kwargs)
+
+    def run(self, pl_module: L.LightningModule) -> dict[str, float]:
+        """All rollouts for the current weights; returns flat metrics (also usable outside training)."""
+        self._setup()
+        env, spec = self._env, self._env.spec
+        seeds = evaluation_seeds(self.seed, self.episodes)
+        metrics: dict[str, float] = {}
+        best_per_pilot = []
+        curves: dict[str, dict[str, list[float]]] = {}
+        for pilot_name, eps in self.pilots.items():
+            pilot = make_pilot(pilot_name, self._expert, eps, spec.action_low, spec.action_high)
+            if pilot_name not in self._surrogate:
+                self._surrogate[pilot_name] = rollout(env, pilot, None, 0.0, seeds, pilot_seed=self.seed).summary()
+            for key in ("success", "crash"):
+                metrics[f"rollout/{pilot_name}/surrogate/{key}"] = self._surrogate[pilot_name][key]
+            for joint in self.joint:
+                if joint and getattr(pl_module, "forward_model", None) is None:
+                    continue
+                variant = "csa-joint" if joint else "csa"
+                copilot = pl_module.as_copilot(joint=joint)
+                successes = []
+                for alpha in self.alphas:
+                    summary = rollout(env, pilot, copilot, alpha, seeds, pilot_seed=self.seed).summary()
+                    for key in ("success", "crash", "action_deviation"):
+                        metrics[f"rollout/{pilot_name}/{variant}/alpha_{alpha:g}/{key}"] = summary[key]
+                    successes.append(summary["success"])
+                curves.setdefault(pilot_name, {})[variant] = successes
+                metrics[f"rollout/{pilot_name}/{variant}/best_success"] = max(successes)
+                if not joint:
+                    best_per_pilot.append(max(successes))
+        metrics[SCORE] = float(np.mean(best_per_pilot)) if best_per_pilot else 0.0
+        self._curves = curves
+        return metrics
+
+    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking:
+            return
+        score = torch.zeros(1, device=pl_module.device)
+        if trainer.is_global_zero:
+            was_training = pl_module.training
+            pl_module.eval()
+            metrics = self.run(pl_module)
+            pl_module.train(was_training)
+            score[0] = metrics[SCORE]
+            for logger in trainer.loggers:
+                logger.log_metrics({k: v for k, v in metrics.items() if k != SCORE}, step=trainer.global_step)
+            self._log_figure(trainer)
+        score = trainer.strategy.broadcast(score, src=0)
+        pl_module.log(SCORE, float(score[0]), prog_bar=True, rank_zero_only=False, sync_dist=False)
+
+    def _log_figure(self, trainer: L.Trainer) -> None:
+        experiment = getattr(trainer.logger, "experiment", None)
+        if experiment is None or not hasattr(experiment, "add_figure"):
+            return
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(self._curves), figsize=(3.2 * len(self._curves), 3), squeeze=False)
+        for ax, (pilot_name, variants) in zip(axes[0], self._curves.items()):
+            for variant, ys in variants.items():
+                ax.plot(self.alphas, ys, marker="o", label=variant)
+            ax.axhline(self._surrogate[pilot_name]["success"], color="gray", ls="--", label="surrogate")
+            ax.set_title(f"{pilot_name} (eps={self.pilots[pilot_name]:g})")
+            ax.set_xlabel("alpha")
+            ax.set_ylim(-2, 102)
+        axes[0][0].set_ylabel("success %")
+        axes[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        experiment.add_figure("charts/success_vs_alpha", fig, global_step=trainer.global_step)
+        plt.close(fig)

@@ -1,0 +1,196 @@
+"""Expert data collection with rejection sampling (paper sec. 4.2): keep successful episodes only.
+
+A TorchRL `Collector` rolls the expert (a TensorDictModule) in a `TorchRLBatchedEnv`; finished
+episodes are kept when they succeeded, until `num_transitions` transitions are kept. The dataset is a
+TensorDict memory-map written to `<path>.tmp-*` and renamed to `<path>` only when complete, with
+`metadata.json` beside the tensors. A second call with the same settings reuses it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from csa_lightning.envs import env_spec, make_batched_env
+from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
+from csa_lightning.experts import make_expert
+
+log = logging.getLogger(__name__)
+METADATA = "metadata.json"
+DATASET_FORMAT = 1
+
+
+def library_versions() -> dict[str, str]:
+    import gymnasium
+    import lightning
+    import tensordict
+    import torchrl
+
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "lightning": lightning.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any] | None:
+    meta = Path(path) / METADATA
+    if not meta.is_file():
+        return None
+    return json.loads(meta.read_text())
+
+
+def collect(
+    path: str,
+    env: str = "lander",
+    expert: str = "heuristic",
+    num_transitions: int = 200_000,  # paper sec. 4.2: 200K transitions per simulated task
+    num_envs: int = 16,
+    seed: int = 0,
+    frames_per_env: int = 200,
+    max_episodes: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    expert_kwargs: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Collect (or reuse) a successful-episodes-only dataset at `path`; returns the path."""
+    env_kwargs, expert_kwargs = dict(env_kwargs or {}), dict(expert_kwargs or {})
+    request = {"env": env, "expert": expert, "num_transitions": num_transitions, "seed": seed,
+               "env_kwargs": env_kwargs, "expert_kwargs": expert_kwargs}
+    target = Path(path)
+    existing = read_metadata(target)
+    if existing is not None and not overwrite:
+        previous = {k: existing.get(k) for k in request}
+        if previous == request:
+            log.info("reusing the dataset at %s (%d transitions)", target, existing["num_transitions"])
+            return target
+        raise FileExistsError(
+            f"{target} holds a dataset collected with different settings:\n  on disk: {previous}\n  asked:   {request}\n"
+            "choose another data path, or pass overwrite=True (--overwrite true) to replace it"
+        )
+    if target.exists() and existing is None and not overwrite:
+        raise FileExistsError(f"{target} exists but has no {METADATA}: it is not a complete dataset; remove it or pass overwrite")
+
+    torch.manual_seed(seed)
+    spec = env_spec(env, **env_kwargs)
+    policy = make_expert(expert, env, **expert_kwargs)
+    batched = make_batched_env(env, num_envs, **env_kwargs)
+    torchrl_env = TorchRLBatchedEnv(batched, seed=seed)
+    collector = Collector(torchrl_env, policy, frames_per_batch=num_envs * frames_per_env, total_frames=-1)
+
+    keep: dict[str, list[np.ndarray]] = {k: [] for k in ("observation", "action", "next_observation", "goal", "episode", "reward", "episode_seed")}
+    partial: list[dict[str, list[np.ndarray]]] = [_empty() for _ in range(num_envs)]
+    kept = tried = succeeded = 0
+    start = time.perf_counter()
+    bar = tqdm(total=num_transitions, desc=f"collect {env}/{expert}", unit="tr", disable=not progress, dynamic_ncols=True)
+    try:
+        for batch in collector:
+            batch = batch.reshape(num_envs, -1) if batch.ndim == 1 else batch
+            obs = batch["observation"].numpy()
+            goal = batch["goal"].numpy()
+            act = batch["action"].numpy()
+            nxt = batch["next", "observation"].numpy()
+            rew = batch["next", "reward"].numpy()[..., 0]
+            done = batch["next", "done"].numpy()[..., 0]
+            success = batch["next", "success"].numpy()[..., 0]
+            ep_seed = batch["episode_seed"].numpy()[..., 0]
+            for i in range(num_envs):
+                t0 = 0
+                ends = np.flatnonzero(done[i])
+                for t_end in list(ends) + [done.shape[1] - 1]:
+                    if t_end < t0:
+                        continue
+                    seg = slice(t0, t_end + 1)
+                    p = partial[i]
+                    p["observation"].append(obs[i, seg]); p["action"].append(act[i, seg]); p["next_observation"].append(nxt[i, seg])
+                    p["goal"].append(goal[i, seg]); p["reward"].append(rew[i, seg]); p["episode_seed"].append(ep_seed[i, seg])
+                    if done[i, t_end] and kept < num_transitions:
+                        tried += 1
+                        if success[i, t_end]:
+                            succeeded += 1
+                            n_new = min(sum(len(x) for x in p["action"]), num_transitions - kept)
+                            for k in p:
+                                keep[k].append(np.concatenate(p[k])[:n_new])
+                            keep["episode"].append(np.full(n_new, succeeded - 1, dtype=np.int64))
+                            kept += n_new
+                            bar.update(n_new)
+                        partial[i] = _empty()
+                    t0 = t_end + 1
+            bar.set_postfix(episodes=tried, success=f"{100.0 * succeeded / max(tried, 1):.0f}%")
+            if kept >= num_transitions:
+                break
+            if max_episodes is not None and tried >= max_episodes:
+                raise RuntimeError(f"only {kept} of {num_transitions} transitions after {tried} episodes: is the expert succeeding?")
+            if tried >= 50 and succeeded == 0:
+                raise RuntimeError(f"the {expert!r} expert failed all of its first {tried} episodes on {env!r}: check the expert")
+    finally:
+        bar.close()
+        collector.shutdown()
+        batched.close()
+    elapsed = time.perf_counter() - start
+
+    data = TensorDict(
+        {
+            "observation": torch.from_numpy(np.concatenate(keep["observation"])).float(),
+            "action": torch.from_numpy(np.concatenate(keep["action"])).float(),
+            "goal": torch.from_numpy(np.concatenate(keep["goal"])).float(),
+            "episode": torch.from_numpy(np.concatenate(keep["episode"])),
+            "reward": torch.from_numpy(np.concatenate(keep["reward"])).float(),
+            "episode_seed": torch.from_numpy(np.concatenate(keep["episode_seed"])),
+            "next": TensorDict({"observation": torch.from_numpy(np.concatenate(keep["next_observation"])).float()}, batch_size=[kept]),
+        },
+        batch_size=[kept],
+    )
+    metadata = {
+        **request,
+        "format": DATASET_FORMAT,
+        "env_spec": spec.to_dict(),
+        "state_dim": spec.state_dim,
+        "action_dim": spec.action_dim,
+        "action_low": list(spec.action_low),
+        "action_high": list(spec.action_high),
+        "num_transitions": kept,
+        "episodes_tried": tried,
+        "episodes_kept": succeeded,
+        "expert_success_rate": succeeded / max(tried, 1),
+        "collection_seconds": elapsed,
+        "transitions_per_second_kept": kept / max(elapsed, 1e-9),
+        "library_versions": library_versions(),
+    }
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{target.name}.tmp-", dir=target.parent))
+    try:
+        data.memmap(str(tmp / "tensors"))
+        (tmp / METADATA).write_text(json.dumps(metadata, indent=2))
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("collected %d transitions from %d/%d successful episodes in %.1fs -> %s", kept, succeeded, tried, elapsed, target)
+    return target
+
+
+def _empty() -> dict[str, list[np.ndarray]]:
+    return {k: [] for k in ("observation", "action", "next_observation", "goal", "reward", "episode_seed")}
+
+
+from torchrl.collectors import Collector  # noqa: E402  (kept last: torchrl import is slow, only collection needs it)

@@ -1,0 +1,134 @@
+"""TransitionDataModule: shuffled batches of expert (s, a, s_n) from a TensorDict memory-map.
+
+The dataset (written by `csa_lightning.datamodules.collection`) stays on disk as a memory-map; each
+batch is one fancy-indexed read (`__getitems__`), not B per-item calls. Train / val are split by
+episode so validation measures generalisation to unseen episodes. Dimensions, action bounds and
+normaliser statistics are known right after construction, so the CLI links them into the modules.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from tensordict import TensorDict
+from torch.utils.data import DataLoader, Dataset
+
+from csa_lightning.datamodules.collection import read_metadata
+from csa_lightning.envs import env_spec
+from csa_lightning.nets import compute_stats
+
+
+class TransitionDataset(Dataset):
+    """Rows `indices` of a transition TensorDict; a list of indices fetches a whole batch at once."""
+
+    def __init__(self, data: TensorDict, indices: torch.Tensor) -> None:
+        self.data, self.indices = data, indices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitems__(self, items: list[int]) -> dict[str, torch.Tensor]:
+        rows = self.indices[torch.as_tensor(items, dtype=torch.long)]
+        batch = self.data[rows]
+        return {"observation": batch["observation"], "action": batch["action"], "next_observation": batch["next", "observation"]}
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([item]).items()}
+
+
+def _identity(batch: Any) -> Any:
+    return batch
+
+
+class TransitionDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        path: str,
+        env: str | None = "lander",  # checked against the dataset's metadata (dims and bounds)
+        batch_size: int = 4096,  # public CSA code
+        val_fraction: float = 0.05,
+        seed: int = 0,
+        num_workers: int = 0,  # 2-core machines: loading in the main process is fastest
+        env_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.path = Path(path)
+        meta = read_metadata(self.path)
+        if meta is None:
+            raise FileNotFoundError(
+                f"no dataset at {str(self.path)!r} (no metadata.json). Collect it first: "
+                "`python -m csa_lightning collect --config <your pipeline config>`"
+            )
+        self.metadata = meta
+        if env is not None:
+            spec = env_spec(env, **(env_kwargs or {}))
+            for key in ("state_dim", "action_dim"):
+                if meta[key] != getattr(spec, key):
+                    raise ValueError(
+                        f"the dataset at {str(self.path)!r} has {key}={meta[key]} (env {meta['env']!r}) but env {env!r} "
+                        f"has {key}={getattr(spec, key)}: collect a dataset for {env!r} or point data.path at one"
+                    )
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+
+    # --- facts linked into the modules --------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return int(self.metadata["state_dim"])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.metadata["action_dim"])
+
+    @property
+    def action_bounds(self) -> tuple[list[float], list[float]]:
+        return list(self.metadata["action_low"]), list(self.metadata["action_high"])
+
+    @cached_property
+    def data(self) -> TensorDict:
+        return TensorDict.load_memmap(str(self.path / "tensors"))
+
+    @cached_property
+    def split(self) -> tuple[torch.Tensor, torch.Tensor]:
+        episodes = self.data["episode"].as_tensor() if hasattr(self.data["episode"], "as_tensor") else self.data["episode"]
+        episodes = torch.as_tensor(episodes)
+        ids = torch.unique(episodes)
+        generator = torch.Generator().manual_seed(self.hparams.seed)
+        ids = ids[torch.randperm(len(ids), generator=generator)]
+        n_val = int(round(len(ids) * self.hparams.val_fraction))
+        if self.hparams.val_fraction > 0:
+            n_val = min(max(n_val, 1), len(ids) - 1)
+        val_mask = torch.isin(episodes, ids[:n_val])
+        return (~val_mask).nonzero().flatten(), val_mask.nonzero().flatten()
+
+    @cached_property
+    def normalizer_stats(self) -> dict[str, list[float]]:
+        train = self.data[self.split[0]]
+        low, high = self.action_bounds
+        return compute_stats(train["observation"], train["action"], train["next", "observation"], low, high)
+
+    # --- loaders ------------------------------------------------------------------------------
+    def _loader(self, indices: torch.Tensor, shuffle: bool) -> DataLoader:
+        batch_size = min(self.hparams.batch_size, len(indices))
+        return DataLoader(
+            TransitionDataset(self.data, indices),
+            batch_size=batch_size,
+            shuffle=shuffle,
+            drop_last=shuffle,
+            collate_fn=_identity,
+            num_workers=self.hparams.num_workers,
+            persistent_workers=self.hparams.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.split[0], shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        if len(self.split[1]) == 0:
+            return []
+        return self._loader(self.split[1], shuffle=False)

@@ -1,0 +1,67 @@
+"""Task environments behind one interface (`BatchedEnv`) plus a name -> factory registry.
+
+`make_batched_env("lander", num_envs)` builds a runner; `env_spec("lander")` gives its static
+`EnvSpec` without building any env. Importing this package registers ``csa/GoalLunarLander-v0``
+with gymnasium.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from csa_lightning.envs.base import BatchedEnv, EnvSpec
+from csa_lightning.envs.lander import (
+    ENV_ID as GOAL_LUNAR_LANDER_ID,
+    GoalLunarLander,
+    LanderBatchedEnv,
+    lander_spec,
+    register_goal_lunar_lander,
+)
+
+register_goal_lunar_lander()
+
+# name -> (factory(num_envs, **kwargs) -> BatchedEnv, spec(**kwargs) -> EnvSpec)
+_ENVS: dict[str, tuple[Callable[..., BatchedEnv], Callable[..., EnvSpec]]] = {
+    "lander": (LanderBatchedEnv, lambda max_episode_steps=1000, **_: lander_spec(max_episode_steps)),
+}
+
+
+def register_env(name: str, factory: Callable[..., BatchedEnv], spec: Callable[..., EnvSpec]) -> None:
+    """Add a task: `factory(num_envs, **kwargs)` builds its runner, `spec(**kwargs)` its EnvSpec."""
+    _ENVS[name] = (factory, spec)
+
+
+def available_envs() -> list[str]:
+    return sorted(_ENVS)
+
+
+def _lookup(name: str):
+    try:
+        return _ENVS[name]
+    except KeyError:
+        raise ValueError(f"unknown env {name!r}; known: {available_envs()}") from None
+
+
+def make_batched_env(name: str, num_envs: int, **kwargs: Any) -> BatchedEnv:
+    """Build the batched runner for task `name` (kwargs go to its constructor)."""
+    factory, _ = _lookup(name)
+    return factory(num_envs, **kwargs)
+
+
+def env_spec(name: str, **kwargs: Any) -> EnvSpec:
+    """The task's `EnvSpec` (same kwargs as `make_batched_env`), without building envs."""
+    _, spec = _lookup(name)
+    return spec(**kwargs)
+
+
+__all__ = [
+    "BatchedEnv",
+    "EnvSpec",
+    "GOAL_LUNAR_LANDER_ID",
+    "GoalLunarLander",
+    "LanderBatchedEnv",
+    "available_envs",
+    "env_spec",
+    "make_batched_env",
+    "register_env",
+]

@@ -1,0 +1,376 @@
+"""ManiSkill 3 tasks (PegInsertionSide-v1 "peg", PlugCharger-v1 "charger") behind `BatchedEnv`.
+
+Observations (``obs_mode="state"``, control mode ``pd_ee_delta_pose``, action float32[7] in [-1, 1]):
+
+* ``"observation"``: ManiSkill's flat state observation, what the copilot sees.
+  peg: 43 = qpos 9 + qvel 9 + tcp_pose 7 + peg_pose 7 + peg_half_size 3 + box_hole_pose 7
+  + box_hole_radius 1; charger: 46 = qpos 9 + qvel 9 + tcp_pose 7 + charger_pose 7
+  + receptacle_pose 7 + goal_pose 7. Both already contain the goal (hole / receptacle pose), so
+* ``"goal"``: float32[B, 0] (``goal_dim == 0``).
+* ``"privileged"``: float32[B, 40], the fixed-layout simulator state read by the scripted experts
+  (`csa_lightning.experts.maniskill_scripted`), independent of ManiSkill's flattening order.
+  All poses are world-frame ``(x, y, z, qw, qx, qy, qz)`` (robot base frame == world rotation).
+
+  ======  ===========================================================================
+  index   content
+  ======  ===========================================================================
+  0:7     TCP pose (``agent.tcp.pose``, panda_hand_tcp: z = approach, y = finger axis)
+  7       gripper opening (sum of the two finger joints, 0 .. 0.08 m)
+  8:15    object pose: peg centre / charger (frame at the plug's front face)
+  15:22   object goal pose: peg-centre pose with the head at the hole centre
+          (``env.goal_pose``) / charger goal pose (``env.goal_pose``)
+  22:29   hole pose: ``box_hole_pose`` (x = insertion axis) / receptacle pose
+  29:32   object half size: peg (half length, radius, radius) / charger base half size
+  32      clearance: peg hole radius / charger single-side clearance (5e-4)
+  33      is_grasped (ManiSkill ``agent.is_grasping(obj)``: both fingers in contact), 0 / 1
+  34:37   TCP linear velocity (world, m/s)
+  37:40   TCP angular velocity (world, rad/s)
+  ======  ===========================================================================
+
+Episode outcome (checked after every step, in this order; sticky until the env is reset):
+
+* ``success``: ManiSkill's ``info["success"]`` (peg head inside the hole past its mid-depth /
+  plug within 5 mm and 0.2 rad of the goal); ends the episode.
+* ``crash``: the object fell off the table (its centre below z = -0.05, table top is z = 0) or
+  left the robot's workspace (its centre more than 0.95 m horizontally from the robot base at
+  (-0.615, 0)); ends the episode.
+* ``timeout``: ``max_episode_steps`` steps without either; ends the episode.
+
+Time limits: the paper's 200 (peg) / 300 (charger) steps are the defaults (ManiSkill registers
+100 / 200); the scripted expert needs ~50 steps, so the longer limit only gives corrected /
+corrupted pilots room to recover. Pass ``max_episode_steps`` to change it.
+
+Rewards: ``reward_mode="sparse"`` (1.0 on the step the episode succeeds, else 0). The charger's
+ManiSkill default ("none") gives 0 always; the peg's dense reward halves the step rate.
+
+Backends:
+
+* ``physx_cpu`` (default): ManiSkill refuses ``num_envs > 1`` on the CPU backend (RuntimeError:
+  "Cannot set the sim backend to 'cpu' and have multiple environments"), so the batch is a list
+  of single ManiSkill envs stepped in a loop (one process; parallelise across processes in the
+  collector). Each env reset from seed ``s`` gives the same episode as ``gym.make(...).reset(seed=s)``
+  (the peg task rebuilds its scene with a new peg / hole size on every reset: ~0.1 s per reset;
+  the charger resets in ~3 ms).
+* ``physx_cuda``: one ManiSkill env with ``num_envs`` parallel sub-scenes, batched torch ops only.
+  Done envs keep being simulated (with a zero action) but report their frozen final observation.
+  GPU caveats (ManiSkill behaviour): with ``num_envs > 1`` the peg geometry is sampled once at
+  construction (``reconfiguration_freq=0``), and ManiSkill seeds its torch randomisation with the
+  first seed of a reset call, so a seed fixes an episode only together with the reset pattern.
+  Partial resets pass the full per-env seed list plus ``options={"env_idx": ...}``.
+
+On a machine without a Vulkan render device, `ensure_render_fallback()` is applied before the
+envs are built (see `csa_lightning.envs.headless`); ``render_backend="none"`` is used whenever
+the fallback is active (and by default).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from csa_lightning.envs.base import EnvSpec
+from csa_lightning.envs.headless import ensure_render_fallback
+
+TASKS: dict[str, str] = {"peg": "PegInsertionSide-v1", "charger": "PlugCharger-v1"}
+STATE_DIMS: dict[str, int] = {"peg": 43, "charger": 46}
+DEFAULT_MAX_EPISODE_STEPS: dict[str, int] = {"peg": 200, "charger": 300}
+ACTION_DIM = 7
+PRIVILEGED_DIM = 40
+OUTCOME_KEYS = ("success", "crash", "timeout")
+
+# privileged layout (see the module docstring)
+PRIV_TCP = slice(0, 7)
+PRIV_GRIPPER = 7
+PRIV_OBJ = slice(8, 15)
+PRIV_GOAL = slice(15, 22)
+PRIV_HOLE = slice(22, 29)
+PRIV_SIZE = slice(29, 32)
+PRIV_CLEARANCE = 32
+PRIV_GRASPED = 33
+PRIV_TCP_LINVEL = slice(34, 37)
+PRIV_TCP_ANGVEL = slice(37, 40)
+
+ROBOT_BASE_XY = (-0.615, 0.0)
+CRASH_MIN_Z = -0.05
+CRASH_MAX_XY_DIST = 0.95
+
+
+def task_name(task: str) -> str:
+    """Short name ("peg" / "charger") for a short name or a ManiSkill env id."""
+    if task in TASKS:
+        return task
+    for short, env_id in TASKS.items():
+        if task == env_id:
+            return short
+    raise ValueError(f"unknown ManiSkill task {task!r}; known: {sorted(TASKS)} / {sorted(TASKS.values())}")
+
+
+def maniskill_spec(task: str, max_episode_steps: int | None = None, **_: Any) -> EnvSpec:
+    """Static `EnvSpec` of a ManiSkill task (no env is built, mani_skill is not imported)."""
+    short = task_name(task)
+    steps = DEFAULT_MAX_EPISODE_STEPS[short] if max_episode_steps is None else int(max_episode_steps)
+    return EnvSpec(
+        name=short,
+        state_dim=STATE_DIMS[short],
+        goal_dim=0,
+        action_dim=ACTION_DIM,
+        action_low=(-1.0,) * ACTION_DIM,
+        action_high=(1.0,) * ACTION_DIM,
+        max_episode_steps=steps,
+    )
+
+
+def privileged_state(uenv: Any, task: str) -> torch.Tensor:
+    """float32[n, 40] privileged state of a (batched) unwrapped ManiSkill env; see the docstring."""
+    short = task_name(task)
+    agent = uenv.agent
+    tcp = agent.tcp.pose.raw_pose
+    qpos = agent.robot.get_qpos()
+    n = tcp.shape[0]
+    dev = tcp.device
+    width = (qpos[:, -2] + qpos[:, -1]).reshape(n, 1)
+    if short == "peg":
+        obj = uenv.peg
+        obj_pose = obj.pose.raw_pose
+        goal = uenv.goal_pose.raw_pose
+        hole = uenv.box_hole_pose.raw_pose
+        size = uenv.peg_half_sizes.to(dev).reshape(n, 3)
+        clearance = uenv.box_hole_radii.to(dev).reshape(n, 1)
+    else:
+        obj = uenv.charger
+        obj_pose = obj.pose.raw_pose
+        goal = uenv.goal_pose.raw_pose
+        hole = uenv.receptacle.pose.raw_pose
+        size = torch.as_tensor(uenv._base_size, dtype=torch.float32, device=dev).expand(n, 3)
+        clearance = torch.full((n, 1), float(uenv._clearance), device=dev)
+    grasped = agent.is_grasping(obj).reshape(n, 1).float()
+    linvel = agent.tcp.linear_velocity.reshape(n, 3)
+    angvel = agent.tcp.angular_velocity.reshape(n, 3)
+    parts = [tcp, width, obj_pose, goal.expand(n, 7), hole.expand(n, 7), size, clearance, grasped, linvel, angvel]
+    return torch.cat([p.float().reshape(n, -1) for p in parts], dim=1)
+
+
+def crashed(privileged: torch.Tensor) -> torch.Tensor:
+    """bool[n]: object below the table top by more than 5 cm, or outside the robot's workspace."""
+    obj = privileged[:, PRIV_OBJ]
+    base = torch.tensor(ROBOT_BASE_XY, dtype=obj.dtype, device=obj.device)
+    far = torch.linalg.norm(obj[:, :2] - base, dim=1) > CRASH_MAX_XY_DIST
+    return (obj[:, 2] < CRASH_MIN_Z) | far
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+class ManiSkillBatchedEnv:
+    """`BatchedEnv` over a ManiSkill 3 task; see the module docstring for obs, outcome, backends.
+
+    `info` holds the bool arrays ``success``, ``crash``, ``timeout`` (sticky once done) and the
+    int array ``elapsed_steps``. `step()` also returns ``obs["privileged"]`` for the experts.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        num_envs: int,
+        sim_backend: str = "physx_cpu",
+        max_episode_steps: int | None = None,
+        control_mode: str = "pd_ee_delta_pose",
+        device: str | None = None,
+        reward_mode: str = "sparse",
+        render_backend: str | None = None,
+        **make_kwargs: Any,
+    ):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.task = task_name(task)
+        self.env_id = TASKS[self.task]
+        self.num_envs = int(num_envs)
+        self.spec = maniskill_spec(self.task, max_episode_steps)
+        self.max_episode_steps = self.spec.max_episode_steps
+        self.sim_backend = sim_backend
+        self.headless = ensure_render_fallback()
+        if render_backend is None or self.headless:
+            render_backend = "none"
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the ManiSkill envs)
+
+        self._gpu = sim_backend not in ("physx_cpu", "cpu")
+        kwargs = dict(
+            obs_mode="state",
+            control_mode=control_mode,
+            reward_mode=reward_mode,
+            render_backend=render_backend,
+            sim_backend=sim_backend,
+            # we enforce the time limit ourselves (ManiSkill's TimeLimit would truncate silently)
+            max_episode_steps=self.max_episode_steps + 1,
+            **make_kwargs,
+        )
+        if self._gpu:
+            if device is not None and ":" not in sim_backend and ":" in str(device):
+                # e.g. device="cuda:1" -> sim_backend="physx_cuda:1"
+                kwargs["sim_backend"] = f"{sim_backend}:{str(device).split(':', 1)[1]}"
+            env = gym.make(self.env_id, num_envs=self.num_envs, **kwargs)
+            self.envs = [env]
+            self.device = env.unwrapped.device
+        else:
+            self.envs = [gym.make(self.env_id, **kwargs) for _ in range(self.num_envs)]
+            self.device = torch.device("cpu")
+        self._uenvs = [e.unwrapped for e in self.envs]
+        n = self.num_envs
+        self._state = np.zeros((n, self.spec.state_dim), dtype=np.float32)
+        self._goal = np.zeros((n, 0), dtype=np.float32)
+        self._priv = np.zeros((n, PRIVILEGED_DIM), dtype=np.float32)
+        self._done = np.ones(n, dtype=bool)
+        self._started = np.zeros(n, dtype=bool)
+        self._outcome = {k: np.zeros(n, dtype=bool) for k in OUTCOME_KEYS}
+        self._elapsed = np.zeros(n, dtype=np.int64)
+        self._seeds = np.zeros(n, dtype=np.int64)
+
+    # ------------------------------------------------------------------ helpers
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {
+            "observation": self._state.copy(),
+            "goal": self._goal.copy(),
+            "privileged": self._priv.copy(),
+        }
+
+    def _info(self) -> dict[str, np.ndarray]:
+        info = {k: v.copy() for k, v in self._outcome.items()}
+        info["elapsed_steps"] = self._elapsed.copy()
+        return info
+
+    @property
+    def done(self) -> np.ndarray:
+        return self._done.copy()
+
+    @property
+    def unwrapped_envs(self) -> list[Any]:
+        """The unwrapped ManiSkill env(s): one per env on CPU, a single batched one on GPU."""
+        return list(self._uenvs)
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seeds: Sequence[int], indices: Sequence[int] | None = None) -> dict[str, np.ndarray]:
+        seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
+        if indices is None:
+            if len(seeds) != self.num_envs:
+                raise ValueError(
+                    f"reset() without indices needs one seed per env: got {len(seeds)} seeds "
+                    f"for num_envs={self.num_envs}"
+                )
+            idx = list(range(self.num_envs))
+        else:
+            idx = [int(i) for i in np.asarray(indices).reshape(-1)]
+            if len(idx) != len(seeds):
+                raise ValueError(f"got {len(seeds)} seeds for {len(idx)} indices")
+            bad = [i for i in idx if not 0 <= i < self.num_envs]
+            if bad:
+                raise ValueError(f"indices {bad} out of range for num_envs={self.num_envs}")
+            if len(set(idx)) != len(idx):
+                raise ValueError(f"duplicate indices in {idx}")
+        if not idx:
+            return self._obs()
+        for i, s in zip(idx, seeds):
+            self._seeds[i] = s
+        if self._gpu:
+            uenv = self._uenvs[0]
+            options: dict[str, Any] = {}
+            if len(idx) != self.num_envs:
+                options["env_idx"] = torch.as_tensor(idx, dtype=torch.long, device=self.device)
+            obs, _ = uenv.reset(seed=self._seeds.tolist(), options=options)
+            priv = _to_numpy(privileged_state(uenv, self.task))
+            obs = _to_numpy(obs)
+            self._state[idx] = obs[idx]
+            self._priv[idx] = priv[idx]
+        else:
+            for i, s in zip(idx, seeds):
+                uenv = self._uenvs[i]
+                obs, _ = uenv.reset(seed=s)
+                self._state[i] = _to_numpy(obs).reshape(-1)
+                self._priv[i] = _to_numpy(privileged_state(uenv, self.task)).reshape(-1)
+        self._done[idx] = False
+        self._started[idx] = True
+        self._elapsed[idx] = 0
+        for v in self._outcome.values():
+            v[idx] = False
+        return self._obs()
+
+    def step(self, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        if isinstance(actions, torch.Tensor):
+            actions = actions.detach().cpu().numpy()
+        actions = np.asarray(actions, dtype=np.float32)
+        expected = (self.num_envs, self.spec.action_dim)
+        if actions.shape != expected:
+            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
+        if not self._started.all():
+            missing = np.flatnonzero(~self._started).tolist()
+            raise RuntimeError(f"envs {missing} were never reset; call reset() first")
+        actions = np.clip(np.nan_to_num(actions), -1.0, 1.0)
+        reward = np.zeros(self.num_envs, dtype=np.float32)
+        active = np.flatnonzero(~self._done)
+        if active.size == 0:
+            return self._obs(), reward, self._done.copy(), self._info()
+        if self._gpu:
+            uenv = self._uenvs[0]
+            act = torch.as_tensor(actions, device=self.device)
+            act[torch.as_tensor(self._done, device=self.device)] = 0.0
+            obs, _, _, _, info = uenv.step(act)
+            priv_t = privileged_state(uenv, self.task)
+            success = _to_numpy(info["success"]).reshape(-1).astype(bool)
+            crash = _to_numpy(crashed(priv_t)).reshape(-1)
+            obs = _to_numpy(obs)
+            priv = _to_numpy(priv_t)
+            self._state[active] = obs[active]
+            self._priv[active] = priv[active]
+            self._apply_outcome(active, success[active], crash[active], reward)
+        else:
+            succ = np.zeros(active.size, dtype=bool)
+            crash = np.zeros(active.size, dtype=bool)
+            for j, i in enumerate(active):
+                uenv = self._uenvs[i]
+                obs, _, _, _, info = uenv.step(actions[i : i + 1])
+                priv_t = privileged_state(uenv, self.task)
+                self._state[i] = _to_numpy(obs).reshape(-1)
+                self._priv[i] = _to_numpy(priv_t).reshape(-1)
+                succ[j] = bool(info["success"].reshape(-1)[0])
+                crash[j] = bool(crashed(priv_t)[0])
+            self._apply_outcome(active, succ, crash, reward)
+        return self._obs(), reward, self._done.copy(), self._info()
+
+    def _apply_outcome(self, active: np.ndarray, success: np.ndarray, crash: np.ndarray, reward: np.ndarray) -> None:
+        self._elapsed[active] += 1
+        crash = crash & ~success
+        timeout = (self._elapsed[active] >= self.max_episode_steps) & ~success & ~crash
+        self._outcome["success"][active] = success
+        self._outcome["crash"][active] = crash
+        self._outcome["timeout"][active] = timeout
+        reward[active] = success.astype(np.float32)
+        self._done[active] = success | crash | timeout
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+        self.envs = []
+        self._uenvs = []
+
+
+def make_peg_env(num_envs: int, **kwargs: Any) -> ManiSkillBatchedEnv:
+    """Registry factory for "peg" (PegInsertionSide-v1)."""
+    return ManiSkillBatchedEnv("peg", num_envs, **kwargs)
+
+
+def make_charger_env(num_envs: int, **kwargs: Any) -> ManiSkillBatchedEnv:
+    """Registry factory for "charger" (PlugCharger-v1)."""
+    return ManiSkillBatchedEnv("charger", num_envs, **kwargs)
+
+
+def peg_spec(max_episode_steps: int | None = None, **_: Any) -> EnvSpec:
+    return maniskill_spec("peg", max_episode_steps)
+
+
+def charger_spec(max_episode_steps: int | None = None, **_: Any) -> EnvSpec:
+    return maniskill_spec("charger", max_episode_steps)

@@ -1,0 +1,7 @@
+"""Rollouts and the paper's evaluation protocol."""
+
+from csa_lightning.evaluation.calibrate import calibrate
+from csa_lightning.evaluation.protocol import evaluate
+from csa_lightning.evaluation.rollout import RolloutResult, evaluation_seeds, rollout
+
+__all__ = ["RolloutResult", "calibrate", "evaluate", "evaluation_seeds", "rollout"]

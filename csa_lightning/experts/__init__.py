@@ -1,0 +1,37 @@
+"""Experts (privileged policies that see the goal) behind a (name, env) -> factory registry."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from tensordict.nn import TensorDictModule
+
+from csa_lightning.experts.lander_heuristic import LanderHeuristic, make_lander_heuristic_expert
+
+_EXPERTS: dict[tuple[str, str], Callable[..., TensorDictModule]] = {
+    ("heuristic", "lander"): make_lander_heuristic_expert,
+}
+
+
+def register_expert(name: str, env_name: str, factory: Callable[..., TensorDictModule]) -> None:
+    _EXPERTS[(name, env_name)] = factory
+
+
+register_expert("sac", "lander", lambda path, **kw: __import__("csa_lightning.experts.learned", fromlist=["load_learned_expert"]).load_learned_expert(path, "lander", **kw))  # lazy: torchrl loads on first use
+
+
+def available_experts() -> list[tuple[str, str]]:
+    return sorted(_EXPERTS)
+
+
+def make_expert(name: str, env_name: str, **kwargs: Any) -> TensorDictModule:
+    """Build expert `name` for task `env_name` (in_keys observation, goal; out_key action)."""
+    try:
+        factory = _EXPERTS[(name, env_name)]
+    except KeyError:
+        options = ", ".join(f"{n!r} for {e!r}" for n, e in available_experts())
+        raise ValueError(f"no expert {name!r} for env {env_name!r}; available: {options}") from None
+    return factory(**kwargs)
+
+
+__all__ = ["LanderHeuristic", "available_experts", "make_expert", "make_lander_heuristic_expert", "register_expert"]

@@ -1,0 +1,160 @@
+"""The consistency student: one network call from a user action to an expert-like action.
+
+Consistency distillation (Song et al. 2023, Alg. 2; paper sec. 3.1): draw a grid level n,
+a^{t_n} = a + sigma_n z, take ONE Heun step of the frozen teacher to the next lower level to get
+a^{t_{n+1}} on the same PF-ODE trajectory, and pull f_theta(a^{t_n}) towards f_target(a^{t_{n+1}}),
+where f_target is an EMA of the student (no gradient). Boundary scalings make f(x, sigma_min) = x.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+from csa_lightning.diffusion import edm
+from csa_lightning.modules.base import TransitionModule
+from csa_lightning.modules.forward_model import ForwardModel
+from csa_lightning.modules.teacher import EDMTeacher, build_denoiser
+
+
+class ConsistencyStudent(TransitionModule):
+    checkpoint_kind = "consistency_student"
+
+    def __init__(
+        self,
+        teacher_checkpoint: str,
+        forward_checkpoint: str | None = None,  # needed for CSA-dagger (joint=True) at inference
+        num_levels: int = 40,  # Song et al. 2023 CD (ImageNet/LSUN): N = 40; public CSA code 80 (slower to propagate)
+        target_ema: float = 0.95,  # Song et al. 2023 CD: mu = 0.95; public CSA code 0.999 (needs far longer training)
+        loss_weighting: str = "edm",  # public code: 1/sigma^2 + 4 = EDM's lambda(sigma) with sigma_data 0.5
+        cond_mixture_gamma: float = 0.5,  # as the teacher (paper eq. 3)
+        deploy_weights: str = "target",  # which weights the copilot uses: the EMA target or the online student
+        lr: float = 3e-4,  # public code: RAdam 3e-4
+        weight_decay: float = 0.0,
+        cosine_schedule: bool = True,
+        state_dim: int | None = None,  # checked against the teacher when given (linked from the data)
+        action_dim: int | None = None,
+        normalizer_stats: Mapping[str, Any] | None = None,  # ignored: the student uses the teacher's scaling
+    ) -> None:
+        teacher, normalizer, meta = EDMTeacher.denoiser_from_checkpoint(teacher_checkpoint)
+        for name, given in (("state_dim", state_dim), ("action_dim", action_dim)):
+            if given is not None and given != meta[name]:
+                raise ValueError(
+                    f"the teacher checkpoint {teacher_checkpoint!r} has {name}={meta[name]} but the data has {given}: "
+                    "train the teacher on this dataset"
+                )
+        super().__init__(meta["state_dim"], meta["action_dim"], normalizer.stats())
+        if loss_weighting not in ("edm", "uniform"):
+            raise ValueError(f"loss_weighting must be 'edm' or 'uniform', got {loss_weighting!r}")
+        if deploy_weights not in ("target", "online"):
+            raise ValueError(f"deploy_weights must be 'target' or 'online', got {deploy_weights!r}")
+        self.save_hyperparameters(ignore=["normalizer_stats"])
+        self.denoiser_config = dict(meta["denoiser"])
+        self.teacher = teacher.requires_grad_(False).eval()
+        self.student = build_denoiser(self.denoiser_config, boundary_condition=True)
+        self.student.net.load_state_dict(teacher.net.state_dict())  # paper: initialised from the teacher
+        self.target = AveragedModel(self.student, multi_avg_fn=get_ema_multi_avg_fn(target_ema), use_buffers=True)
+        self.target.requires_grad_(False)
+        self.forward_config = None
+        self.forward_model = None
+        if forward_checkpoint:
+            self.forward_model, self.forward_config = ForwardModel.predictor_from_checkpoint(forward_checkpoint)
+            self.forward_model.requires_grad_(False).eval()
+            if self.forward_config["state_dim"] != self.state_dim or self.forward_config["action_dim"] != self.action_dim:
+                raise ValueError(
+                    f"forward model {forward_checkpoint!r} has dims {self.forward_config} but the teacher has "
+                    f"state_dim={self.state_dim}, action_dim={self.action_dim}: train both on the same dataset"
+                )
+        grid = edm.karras_sigmas(num_levels, meta["denoiser"]["sigma_min"], meta["denoiser"]["sigma_max"], meta["denoiser"]["rho"])
+        self.register_buffer("grid", grid.float(), persistent=False)
+
+    def train(self, mode: bool = True) -> "ConsistencyStudent":
+        super().train(mode)
+        self.teacher.eval()  # frozen: never in training mode
+        if self.forward_model is not None:
+            self.forward_model.eval()
+        return self
+
+    def on_fit_start(self) -> None:
+        pass  # the normaliser comes from the teacher: the student must see actions in the teacher's scale
+
+    def weight(self, sigma: Tensor) -> Tensor:
+        if self.hparams.loss_weighting == "uniform":
+            return torch.ones_like(sigma)
+        sd = self.denoiser_config["sigma_data"]
+        return (sigma**2 + sd**2) / (sigma * sd) ** 2
+
+    def distillation_loss(self, action: Tensor, cond1: Tensor, cond2: Tensor | None, index: Tensor, noise: Tensor, mask: Tensor | None) -> Tensor:
+        """Per-sample consistency loss between adjacent grid levels n (noisier) and n + 1."""
+        sigma, sigma_next = self.grid[index], self.grid[index + 1]  # grid is decreasing: next is less noisy
+        x = action + edm.append_dims(sigma, action.ndim) * noise
+        with torch.no_grad():
+            x_next = edm.heun_step(lambda y, s: self.teacher(y, s, cond1, cond2, mask), x, sigma, sigma_next)
+            target = self.target(x_next, sigma_next, cond1, cond2, mask)
+        prediction = self.student(x, sigma, cond1, cond2, mask)
+        return self.weight(sigma) * (prediction - target).pow(2).mean(-1)
+
+    def joint_mask(self, n: int) -> Tensor:
+        """As the teacher: the first (1 - gamma) n rows see cond2 (deterministic mixture, paper eq. 3)."""
+        return torch.arange(n, device=self.device) < round((1.0 - self.hparams.cond_mixture_gamma) * n)
+
+    def conditions(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        self.check_batch(batch)
+        n = self.normalizer
+        return n.normalize_action(batch["action"]), n.normalize_state(batch["observation"]), n.direction(batch["observation"], batch["next_observation"])
+
+    def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
+        action, cond1, cond2 = self.conditions(batch)
+        bs = action.shape[0]
+        index = torch.randint(0, self.hparams.num_levels - 1, (bs,), device=self.device)
+        mask = self.joint_mask(bs)
+        per_sample = self.distillation_loss(action, cond1, cond2, index, torch.randn_like(action), mask)
+        loss = per_sample.mean()
+        logs = {"losses/distillation": loss}
+        if mask.any():
+            logs["losses/distillation_joint"] = per_sample[mask].mean()
+        if (~mask).any():
+            logs["losses/distillation_cond"] = per_sample[~mask].mean()
+        self.log_dict(logs, batch_size=bs)
+        self.log("loss", loss, prog_bar=True, logger=False, batch_size=bs)
+        return loss
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        # after the optimiser step: every DDP rank holds the same student, so the same target
+        self.target.update_parameters(self.student)
+
+    def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> None:
+        """One-step denoising error against the expert action, and agreement with the teacher's ODE."""
+        action, cond1, cond2 = self.conditions(batch)
+        bs = action.shape[0]
+        generator = torch.Generator(device=self.device).manual_seed(batch_idx)
+        noise = torch.randn(action.shape, generator=generator, device=self.device)
+        deployed = self.deployed()
+        for alpha in (0.3, 0.5, 0.7, 1.0):
+            sigma = action.new_full((bs,), edm.alpha_to_sigma(alpha, self.denoiser_config["sigma_min"], self.denoiser_config["sigma_max"], self.denoiser_config["rho"]))
+            one_step = deployed(action + edm.append_dims(sigma, 2) * noise, sigma, cond1, cond2)
+            self.log(f"val/one_step_mse_alpha_{alpha:g}", (one_step - action).pow(2).mean(), batch_size=bs, sync_dist=True)
+        index = torch.randint(0, self.hparams.num_levels - 1, (bs,), generator=generator, device=self.device)
+        loss = self.distillation_loss(action, cond1, cond2, index, noise, self.joint_mask(bs)).mean()
+        self.log("val/loss", loss, prog_bar=True, batch_size=bs, sync_dist=True)
+
+    def deployed(self) -> torch.nn.Module:
+        return self.target.module if self.hparams.deploy_weights == "target" else self.student
+
+    def as_copilot(self, joint: bool = False) -> "CSACopilot":
+        """The copilot with the current weights (shared, not copied): what the rollout callback evaluates."""
+        from csa_lightning.copilots.csa import CSACopilot
+
+        d = self.denoiser_config
+        return CSACopilot(self.deployed(), self.normalizer, d["sigma_min"], d["sigma_max"], d["rho"], self.forward_model, joint, self.device)
+
+    def csa_metadata(self) -> dict[str, Any]:
+        meta = super().csa_metadata()
+        meta["denoiser"] = self.denoiser_config
+        meta["forward"] = self.forward_config
+        meta["deploy_weights"] = self.hparams.deploy_weights
+        return meta
+

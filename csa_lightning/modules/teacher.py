@@ -1,0 +1,175 @@
+"""The EDM teacher: a conditional denoiser of expert actions given the state (and intent).
+
+D(a^t; sigma, s, d) with d = (s_n - s)/||s_n - s|| optional (paper sec. 3.1). Trained on the
+mixture L = (1 - gamma) L_joint + gamma L_cond (public code: a deterministic mixture, gamma 0.5)
+with the learned uncertainty weighting exp(-u(sigma)) * mse + u(sigma).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from csa_lightning.diffusion import edm
+from csa_lightning.modules.base import TransitionModule, load_checkpoint, substate
+from csa_lightning.nets import ConditionalDenoiserMLP, LossWeightNet, Normalizer, Preconditioned
+
+# noise-level buckets for the per-bucket teacher loss (log-spaced over the EDM range)
+SIGMA_BUCKETS = (0.01, 0.1, 1.0, 10.0)
+
+
+def bucket_names() -> list[str]:
+    edges = (edm.SIGMA_MIN,) + SIGMA_BUCKETS + (edm.SIGMA_MAX,)
+    return [f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:])]
+
+
+class EDMTeacher(TransitionModule):
+    checkpoint_kind = "edm_teacher"
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        normalizer_stats: Mapping[str, Any] | None = None,
+        hidden_dim: int = 256,  # public CSA code
+        num_layers: int = 3,  # paper: three-layer MLP with residual conditioning
+        sigma_min: float = edm.SIGMA_MIN,  # paper app. "EDM Details" (EDM defaults)
+        sigma_max: float = edm.SIGMA_MAX,
+        sigma_data: float = edm.SIGMA_DATA,
+        rho: float = edm.RHO,
+        sigma_sampling: str = "lognormal",  # public code; the paper's text says "grid" (uniform index)
+        p_mean: float = -1.2,  # public code / EDM
+        p_std: float = 1.6,
+        num_levels: int = 80,  # grid size when sigma_sampling == "grid" (public code N = 80)
+        cond_mixture_gamma: float = 0.5,  # paper eq. 3, public code 0.5
+        lr: float = 3e-4,  # public code: RAdam 3e-4
+        weight_decay: float = 0.0,
+        cosine_schedule: bool = True,
+        val_sigmas: Sequence[float] = (0.01, 0.1, 0.5, 2.0, 10.0),
+        val_sample_steps: int = 18,  # EDM's default Heun grid for sample-quality checks
+    ) -> None:
+        super().__init__(state_dim, action_dim, normalizer_stats)
+        if sigma_sampling not in ("lognormal", "grid"):
+            raise ValueError(f"sigma_sampling must be 'lognormal' or 'grid', got {sigma_sampling!r}")
+        if not 0.0 <= cond_mixture_gamma <= 1.0:
+            raise ValueError(f"cond_mixture_gamma must be in [0, 1], got {cond_mixture_gamma}")
+        self.save_hyperparameters()
+        self.denoiser = Preconditioned(
+            ConditionalDenoiserMLP(action_dim, state_dim, hidden_dim, num_layers), False, sigma_min, sigma_data
+        )
+        self.loss_weight = LossWeightNet()
+
+    # --- the model ----------------------------------------------------------------------------
+    def conditions(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """(normalised action, cond1, cond2) from a raw batch."""
+        self.check_batch(batch)
+        action = self.normalizer.normalize_action(batch["action"])
+        cond1 = self.normalizer.normalize_state(batch["observation"])
+        cond2 = self.normalizer.direction(batch["observation"], batch["next_observation"])
+        return action, cond1, cond2
+
+    def sample_sigma(self, n: int) -> Tensor:
+        hp = self.hparams
+        if hp.sigma_sampling == "lognormal":
+            return (torch.randn(n, device=self.device) * hp.p_std + hp.p_mean).exp().clamp(hp.sigma_min, hp.sigma_max)
+        grid = edm.karras_sigmas(hp.num_levels, hp.sigma_min, hp.sigma_max, hp.rho, dtype=torch.float32).to(self.device)
+        return grid[torch.randint(0, hp.num_levels, (n,), device=self.device)]
+
+    def joint_mask(self, n: int) -> Tensor:
+        """Deterministic mixture (paper eq. 3): the first (1 - gamma) n rows see cond2, the rest do not.
+        Same objective as (1 - gamma) L_joint + gamma L_cond over the full batch, at half the compute."""
+        return torch.arange(n, device=self.device) < round((1.0 - self.hparams.cond_mixture_gamma) * n)
+
+    def weighted_loss(self, action: Tensor, cond1: Tensor, cond2: Tensor | None, sigma: Tensor, noise: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Per-sample (uncertainty-weighted loss, plain mse)."""
+        denoised = self.denoiser(action + edm.append_dims(sigma, action.ndim) * noise, sigma, cond1, cond2, mask)
+        mse = (denoised - action).pow(2).mean(-1)
+        u = self.loss_weight(sigma)
+        return torch.exp(-u) * mse + u, mse
+
+    def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
+        action, cond1, cond2 = self.conditions(batch)
+        bs = action.shape[0]
+        sigma = self.sample_sigma(bs)
+        mask = self.joint_mask(bs)
+        per_sample, mse = self.weighted_loss(action, cond1, cond2, sigma, torch.randn_like(action), mask)
+        loss = per_sample.mean()
+        logs = {"losses/teacher": loss}
+        if mask.any():
+            logs["losses/teacher_joint"] = per_sample[mask].mean()
+        if (~mask).any():
+            logs["losses/teacher_cond"] = per_sample[~mask].mean()
+        self.log_dict(logs, batch_size=bs)
+        self.log("loss", loss, prog_bar=True, logger=False, batch_size=bs)
+        self.log_buckets("losses/teacher_mse", sigma, mse.detach())
+        return loss
+
+    def log_buckets(self, prefix: str, sigma: Tensor, values: Tensor) -> None:
+        edges = torch.tensor(SIGMA_BUCKETS, device=sigma.device)
+        index = torch.bucketize(sigma, edges)
+        for i, name in enumerate(bucket_names()):
+            mask = index == i
+            if mask.any():
+                self.log(f"{prefix}/sigma_{name}", values[mask].mean(), batch_size=int(mask.sum()))
+
+    # --- validation ---------------------------------------------------------------------------
+    def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> None:
+        action, cond1, cond2 = self.conditions(batch)
+        bs = action.shape[0]
+        generator = torch.Generator(device=self.device).manual_seed(batch_idx)
+        noise = torch.randn(action.shape, generator=generator, device=self.device)
+        for s in self.hparams.val_sigmas:
+            sigma = action.new_full((bs,), float(s))
+            _, mse = self.weighted_loss(action, cond1, cond2, sigma, noise, None)
+            self.log(f"val/denoise_mse_sigma_{s:g}", mse.mean(), batch_size=bs, sync_dist=True)
+        per_sample, _ = self.weighted_loss(action, cond1, cond2, self.sample_sigma(bs), noise, self.joint_mask(bs))
+        self.log("val/loss", per_sample.mean(), batch_size=bs, prog_bar=True, sync_dist=True)
+        if batch_idx == 0:  # multi-step Heun sampling from pure noise: does the teacher reproduce expert actions?
+            sigmas = torch.cat([self.grid(self.hparams.val_sample_steps), action.new_zeros(1)])
+            start = noise * self.hparams.sigma_max
+            for name, c2 in (("joint", cond2), ("cond", None)):
+                sample = edm.heun_sample(lambda x, s: self.denoiser(x, s, cond1, c2), start, sigmas)
+                self.log(f"val/heun_sample_mse_{name}", (sample - action).pow(2).mean(), batch_size=bs, sync_dist=True)
+
+    def on_validation_epoch_end(self) -> None:
+        with torch.no_grad():  # the learned weighting u(sigma) = log of the expected mse at sigma
+            for s in self.hparams.val_sigmas:
+                u = self.loss_weight(torch.tensor([float(s)], device=self.device))
+                self.log(f"charts/u_sigma_{s:g}", u.squeeze(), sync_dist=True)
+
+    def grid(self, num_levels: int) -> Tensor:
+        hp = self.hparams
+        return edm.karras_sigmas(num_levels, hp.sigma_min, hp.sigma_max, hp.rho, dtype=torch.float32).to(self.device)
+
+    # --- checkpoints --------------------------------------------------------------------------
+    def csa_metadata(self) -> dict[str, Any]:
+        meta = super().csa_metadata()
+        hp = self.hparams
+        meta["denoiser"] = denoiser_config(hp)
+        return meta
+
+    @classmethod
+    def denoiser_from_checkpoint(cls, path: str) -> tuple[Preconditioned, Normalizer, dict[str, Any]]:
+        """The frozen teacher denoiser and its normaliser, rebuilt from a checkpoint alone."""
+        checkpoint = load_checkpoint(path, cls.checkpoint_kind)
+        meta = checkpoint["csa"]
+        denoiser = build_denoiser(meta["denoiser"], boundary_condition=False)
+        denoiser.load_state_dict(substate(checkpoint["state_dict"], "denoiser."))
+        normalizer = Normalizer(meta["state_dim"], meta["action_dim"])
+        normalizer.load_state_dict(substate(checkpoint["state_dict"], "normalizer."))
+        return denoiser, normalizer, meta
+
+
+def denoiser_config(hp: Mapping[str, Any]) -> dict[str, Any]:
+    keys = ("state_dim", "action_dim", "hidden_dim", "num_layers", "sigma_min", "sigma_max", "sigma_data", "rho")
+    return {k: hp[k] for k in keys}
+
+
+def build_denoiser(config: Mapping[str, Any], boundary_condition: bool) -> Preconditioned:
+    net = ConditionalDenoiserMLP(config["action_dim"], config["state_dim"], config["hidden_dim"], config["num_layers"])
+    return Preconditioned(net, boundary_condition, config["sigma_min"], config["sigma_data"])
+
+
+__all__ = ["EDMTeacher", "build_denoiser", "denoiser_config"]

@@ -1,0 +1,102 @@
+"""Surrogate pilots: corrupted experts that stand in for a human (paper sec. 4.3; predecessor code).
+
+One interface for callbacks, evaluation and scripts: `reset(num_envs, seed)` then
+`act(obs) -> action` on a batch of observation dicts (numpy), with its own seeded generator.
+  * noisy  : with probability eps a uniform random action, else the expert's.
+  * laggy  : with probability eps repeat the pilot's previous action, else a fresh expert action.
+  * noised : expert action + N(0, eps^2), clipped to the action bounds.
+  * slow   : (1 - eps) * expert action.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+PILOT_NAMES = ("noisy", "laggy", "noised", "slow")
+
+
+class Pilot:
+    """The clean expert (eps is ignored); subclasses corrupt `expert_action`."""
+
+    name = "expert"
+
+    def __init__(self, expert: TensorDictModule, eps: float, action_low: Sequence[float], action_high: Sequence[float]) -> None:
+        if not 0.0 <= eps <= 1.0:
+            raise ValueError(f"pilot flaw eps must be in [0, 1], got {eps}")
+        self.expert, self.eps = expert, float(eps)
+        self.low = np.asarray(action_low, dtype=np.float32)
+        self.high = np.asarray(action_high, dtype=np.float32)
+        self.rng = np.random.default_rng(0)
+        self.previous: np.ndarray | None = None
+
+    def reset(self, num_envs: int, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.previous = None
+
+    @torch.no_grad()
+    def expert_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        batch = obs["observation"].shape[0]
+        td = TensorDict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in obs.items()}, batch_size=[batch])
+        return self.expert(td)["action"].numpy().astype(np.float32)
+
+    def act(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        action = self.corrupt(self.expert_action(obs))
+        self.previous = action
+        return action
+
+    def corrupt(self, action: np.ndarray) -> np.ndarray:
+        return action
+
+    def flip(self, batch: int) -> np.ndarray:
+        return self.rng.random(batch) < self.eps
+
+
+class NoisyPilot(Pilot):
+    name = "noisy"
+
+    def corrupt(self, action: np.ndarray) -> np.ndarray:
+        random = self.rng.uniform(self.low, self.high, size=action.shape).astype(np.float32)
+        return np.where(self.flip(len(action))[:, None], random, action)
+
+
+class LaggyPilot(Pilot):
+    name = "laggy"
+
+    def corrupt(self, action: np.ndarray) -> np.ndarray:
+        if self.previous is None or self.previous.shape != action.shape:
+            return action
+        return np.where(self.flip(len(action))[:, None], self.previous, action)
+
+
+class NoisedPilot(Pilot):
+    name = "noised"
+
+    def corrupt(self, action: np.ndarray) -> np.ndarray:
+        noisy = action + self.rng.normal(0.0, self.eps, size=action.shape).astype(np.float32)
+        return np.clip(noisy, self.low, self.high)
+
+
+class SlowPilot(Pilot):
+    name = "slow"
+
+    def corrupt(self, action: np.ndarray) -> np.ndarray:
+        return (1.0 - self.eps) * action
+
+
+_PILOTS: dict[str, type[Pilot]] = {"expert": Pilot, "noisy": NoisyPilot, "laggy": LaggyPilot, "noised": NoisedPilot, "slow": SlowPilot}
+
+
+def make_pilot(name: str, expert: TensorDictModule, eps: float, action_low: Sequence[float], action_high: Sequence[float]) -> Pilot:
+    try:
+        cls = _PILOTS[name]
+    except KeyError:
+        raise ValueError(f"unknown pilot {name!r}; known: {sorted(_PILOTS)}") from None
+    return cls(expert, eps, action_low, action_high)
+
+
+__all__ = ["PILOT_NAMES", "LaggyPilot", "NoisedPilot", "NoisyPilot", "Pilot", "SlowPilot", "make_pilot"]

@@ -1,0 +1,81 @@
+"""Collection with rejection sampling and the memory-mapped TransitionDataModule."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from csa_lightning.datamodules import TransitionDataModule, collect, read_metadata
+from csa_lightning.envs import EnvSpec, register_env
+from csa_lightning.envs.lander import LanderBatchedEnv
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "lander"
+    collect(str(path), num_transitions=3000, num_envs=4, seed=3, progress=False)
+    return path
+
+
+def test_dataset_layout_and_metadata(dataset):
+    meta = read_metadata(dataset)
+    assert meta["num_transitions"] == 3000 and meta["state_dim"] == 8 and meta["action_dim"] == 2
+    assert meta["episodes_kept"] >= 1 and meta["episodes_tried"] >= meta["episodes_kept"]
+    assert meta["action_low"] == [-1.0, -1.0] and "torch" in meta["library_versions"]
+    dm = TransitionDataModule(str(dataset), batch_size=256)
+    data = dm.data
+    assert data["observation"].shape == (3000, 8) and data["next", "observation"].shape == (3000, 8)
+    assert data["goal"].shape == (3000, 1) and data["action"].shape == (3000, 2)
+    # transitions are consecutive within an episode: next/observation[t] == observation[t + 1]
+    ep = data["episode"]
+    same = (ep[1:] == ep[:-1]).nonzero().flatten()
+    torch.testing.assert_close(data["next", "observation"][same], data["observation"][same + 1])
+    assert not list(dataset.parent.glob("lander.tmp-*")), "temporary folder left behind"
+
+
+def test_second_collect_reuses_and_mismatch_refuses(dataset):
+    before = (dataset / "metadata.json").stat().st_mtime_ns
+    collect(str(dataset), num_transitions=3000, num_envs=4, seed=3, progress=False)
+    assert (dataset / "metadata.json").stat().st_mtime_ns == before
+    with pytest.raises(FileExistsError, match="different settings"):
+        collect(str(dataset), num_transitions=4000, num_envs=4, seed=3, progress=False)
+
+
+def test_incomplete_folder_is_not_taken_for_a_dataset(tmp_path):
+    (tmp_path / "half").mkdir()
+    with pytest.raises(FileExistsError, match="not a complete dataset"):
+        collect(str(tmp_path / "half"), num_transitions=100, progress=False)
+    with pytest.raises(FileNotFoundError, match="Collect it first"):
+        TransitionDataModule(str(tmp_path / "half"))
+
+
+def test_split_by_episode_batches_and_stats(dataset):
+    dm = TransitionDataModule(str(dataset), batch_size=128, val_fraction=0.2)
+    train, val = dm.split
+    episodes = dm.data["episode"]
+    assert set(episodes[train].tolist()).isdisjoint(episodes[val].tolist())
+    assert len(train) + len(val) == 3000 and len(val) > 0
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["observation"].shape == (128, 8) and batch["action"].shape == (128, 2)
+    stats = dm.normalizer_stats
+    np.testing.assert_allclose(stats["state_mean"], dm.data["observation"][train].mean(0).numpy(), atol=1e-4)
+    assert dm.state_dim == 8 and dm.action_dim == 2
+
+
+def test_dataset_that_does_not_match_the_env_is_a_clear_error(dataset):
+    register_env(
+        "fake5",
+        LanderBatchedEnv,
+        lambda **_: EnvSpec("fake5", state_dim=5, goal_dim=1, action_dim=2, action_low=(-1, -1), action_high=(1, 1), max_episode_steps=10),
+    )
+    with pytest.raises(ValueError, match="state_dim=8 .* has state_dim=5"):
+        TransitionDataModule(str(dataset), env="fake5")
+
+
+def test_collection_is_reproducible(tmp_path):
+    a = collect(str(tmp_path / "a"), num_transitions=800, num_envs=2, seed=7, progress=False)
+    b = collect(str(tmp_path / "b"), num_transitions=800, num_envs=2, seed=7, progress=False)
+    da, db = TransitionDataModule(str(a)).data, TransitionDataModule(str(b)).data
+    torch.testing.assert_close(da["action"].clone(), db["action"].clone())
+    assert json.loads((a / "metadata.json").read_text())["episodes_tried"] == json.loads((b / "metadata.json").read_text())["episodes_tried"]

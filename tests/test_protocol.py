@@ -1,0 +1,114 @@
+"""The evaluation protocol and surrogate calibration on the lander, at tiny settings."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from csa_lightning.copilots.base import NoCopilot
+from csa_lightning.copilots.ddpm import DDPMCopilot
+from csa_lightning.copilots.teacher import TeacherCopilot
+from csa_lightning.evaluation.calibrate import calibrate
+from csa_lightning.evaluation.protocol import LATENCY_FIELDS, evaluate, strip_nondeterministic
+from csa_lightning.modules.ddpm import DDPMBaseline
+from csa_lightning.modules.teacher import EDMTeacher
+
+torch.set_num_threads(1)
+ENV_KWARGS = {"max_episode_steps": 100}  # bad copilots would otherwise run lander episodes to 1000 steps
+PILOTS = {"noisy": 0.3, "slow": 0.47}
+ALPHAS = [0.2, 0.6]
+SEEDS, SELECTION = [0, 1], [7]
+ROW_KEYS = {
+    "env", "pilot", "eps", "copilot", "alpha", "seeds", "episodes_per_seed", "success_mean", "success_std", "crash_mean",
+    "crash_std", "timeout_mean", "return_mean", "action_deviation_mean", "nfe", "latency_ms_mean", "latency_ms_std",
+}
+
+
+def save_random_checkpoint(module, path):
+    """A randomly initialised module saved like a trained one (weights_only-loadable)."""
+    torch.save({"state_dict": module.state_dict(), "csa": module.csa_metadata()}, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def copilots(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    ddpm_path = save_random_checkpoint(DDPMBaseline(8, 2, hidden_dim=32, num_steps=10), folder / "ddpm.ckpt")
+    teacher_path = save_random_checkpoint(EDMTeacher(8, 2, hidden_dim=32, num_layers=2), folder / "teacher.ckpt")
+    return {
+        "none": NoCopilot(8, 2),
+        "ddpm": DDPMCopilot.from_checkpoint(ddpm_path, seed=0),
+        "edm-teacher": TeacherCopilot.from_checkpoint(teacher_path, steps=4),
+    }
+
+
+def run(out_dir, copilots):
+    return evaluate(
+        "lander", "heuristic", PILOTS, copilots, ALPHAS, SEEDS, 3, SELECTION, str(out_dir),
+        env_kwargs=ENV_KWARGS, progress=False, latency_repeats=5, latency_warmup=1,
+    )
+
+
+def test_evaluate_writes_results_with_schema_and_is_reproducible(tmp_path, copilots):
+    rows = run(tmp_path / "a", copilots)
+    out = tmp_path / "a"
+    for name in ("results.json", "results.md", "alpha_sweep.png", "fidelity.png"):
+        assert (out / name).is_file(), name
+    for name in ("alpha_sweep.png", "fidelity.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(out.glob("*.tmp"))  # atomic writes leave no temp files behind
+
+    report = json.loads((out / "results.json").read_text())
+    for key in ("rows", "evaluation_seeds", "selection_seeds", "library_versions", "device", "best_alpha"):
+        assert key in report, key
+    assert set(report["library_versions"]) >= {"torch", "lightning", "torchrl", "gymnasium", "numpy", "python"}
+    assert report["evaluation_seeds"] == SEEDS and report["selection_seeds"] == SELECTION
+    # one row per (pilot, copilot, alpha); the bare surrogate once, at alpha 0
+    assert len(rows) == len(report["rows"]) == len(PILOTS) * (1 + 2 * len(ALPHAS))
+    for row in report["rows"]:
+        assert ROW_KEYS <= set(row), ROW_KEYS - set(row)
+        assert row["env"] == "lander" and row["seeds"] == SEEDS and row["episodes_per_seed"] == 3
+        assert row["eps"] == PILOTS[row["pilot"]]
+        for k in ("success_mean", "crash_mean", "timeout_mean"):
+            assert 0.0 <= row[k] <= 100.0
+        if row["copilot"] == "none":
+            assert row["alpha"] == 0.0 and row["nfe"] == 0 and row["latency_ms_mean"] is None
+        else:
+            assert row["alpha"] in ALPHAS
+            assert row["nfe"] == copilots[row["copilot"]].nfe(row["alpha"]) > 0
+            assert row["latency_ms_mean"] > 0
+    # the best alpha is picked on the selection seeds, per pilot and copilot
+    assert set(report["best_alpha"]) == set(PILOTS)
+    for pilot in PILOTS:
+        assert set(report["best_alpha"][pilot]) == {"ddpm", "edm-teacher"}
+    assert all(r["seeds"] == SELECTION for r in report["selection_rows"])
+    md = (out / "results.md").read_text()
+    assert "Table 1" in md and "Surrogate" in md and "disjoint" in md and "selection seeds" in md
+
+    # the same arguments give the same results.json, latency apart (the copilots' generators have moved on)
+    run(tmp_path / "b", copilots)
+    again = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert set(report["nondeterministic_fields"]) == set(LATENCY_FIELDS)
+    assert strip_nondeterministic(again) == strip_nondeterministic(report)
+
+
+def test_evaluate_rejects_overlapping_selection_seeds(tmp_path, copilots):
+    with pytest.raises(ValueError, match="disjoint"):
+        evaluate("lander", "heuristic", PILOTS, copilots, ALPHAS, [0, 1], 2, [1], str(tmp_path), env_kwargs=ENV_KWARGS, progress=False)
+
+
+def test_calibrate_writes_curves(tmp_path, capsys):
+    report = calibrate("lander", "heuristic", ["noisy", "slow"], [0.0, 0.5, 1.0], 4, 0, str(tmp_path), threshold=50.0, env_kwargs=ENV_KWARGS, progress=False)
+    assert (tmp_path / "calibration.png").read_bytes()[:4] == b"\x89PNG"
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    assert saved["pilots"].keys() == {"noisy", "slow"} and saved["eps_grid"] == [0.0, 0.5, 1.0]
+    for name, curve in saved["pilots"].items():
+        assert len(curve["success"]) == len(curve["crash"]) == 3
+        below = [e for e, s in zip(curve["eps"], curve["success"]) if s < 50.0]
+        assert curve["eps_below_threshold"] == (below[0] if below else None)
+        assert saved["eps_below_threshold"][name] == curve["eps_below_threshold"]
+    assert report["eps_below_threshold"] == saved["eps_below_threshold"]
+    assert "noisy" in capsys.readouterr().out
