@@ -26,8 +26,14 @@ stages:
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
   copilots: [none, csa, csa-joint]
-  alphas: [0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0]
+  alphas: [0.2, 0.3, 0.4, 0.5]   # the lander's sweet spot is ~0.2-0.35 (sigma 0.1-0.6); widen with --alphas
   seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10`)
   episodes_per_seed: 30
   selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
   out_dir: "{run_dir}/eval"
+calibrate:                     # python -m csa_lightning calibrate --config conf/lander.yaml
+  pilots: [noisy, laggy, noised, slow]
+  eps_grid: [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+  episodes: 100
+  threshold: 50.0              # report the eps where success first drops below 50 %
+  out_dir: "{run_dir}/calibration"

@@ -11,10 +11,10 @@ model:
 data:
   path: data/lander
   env: lander
-  batch_size: 4096
+  batch_size: 2048
   val_fraction: 0.05
 trainer:
-  max_steps: 3000
+  max_steps: 1500
   check_val_every_n_epoch: 10
   log_every_n_steps: 25
   logger:

@@ -19,10 +19,10 @@ model:
 data:
   path: data/lander
   env: lander
-  batch_size: 4096             # public code
+  batch_size: 2048             # public code: 4096; halved to fit the 30-minute 2-core demo
   val_fraction: 0.05
 trainer:
-  max_steps: 8000              # sized for the 30-minute CPU demo (README); more steps help
+  max_steps: 4000              # ~40 epochs of 200K; sized for the 30-minute 2-core demo (more steps help)
   check_val_every_n_epoch: 10
   log_every_n_steps: 25
   gradient_clip_val: 1.0

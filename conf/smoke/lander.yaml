@@ -26,11 +26,11 @@ stages:
       - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
       - --trainer.max_steps=600
       - --data.batch_size=1024
-      - --trainer.check_val_every_n_epoch=100
+      - --trainer.check_val_every_n_epoch=30   # one validation (with surrogate rollouts) at the end
 evaluate:
   pilots: {noisy: 0.30}
   copilots: [none, csa, csa-joint]
-  alphas: [0.4, 0.6, 0.8]
+  alphas: [0.2, 0.3]
   seeds: 1
   episodes_per_seed: 10
   selection_seeds: 1

@@ -29,7 +29,7 @@ class RolloutCallback(Callback):
         env: str = "lander",
         expert: str = "heuristic",
         pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: the paper's lander eps
-        alphas: Sequence[float] = (0.2, 0.4, 0.6, 0.8),
+        alphas: Sequence[float] = (0.2, 0.3, 0.4),
         episodes: int = 20,
         joint: Sequence[bool] = (False, True),
         seed: int = 0,

@@ -162,6 +162,8 @@ class _InsertionExpert(nn.Module):
         slow_lift_speed: float = 0.02,
         descend_xy_slope: float = 0.15,
         approach_step: float = 0.03,
+        fine_slope: float = 0.1,
+        fine_ang_slope: float = 1.0,
     ):
         super().__init__()
         self.gain_far = gain_far
@@ -191,6 +193,8 @@ class _InsertionExpert(nn.Module):
         self.slow_lift_speed = slow_lift_speed
         self.descend_xy_slope = descend_xy_slope
         self.approach_step = approach_step
+        self.fine_slope = fine_slope
+        self.fine_ang_slope = fine_ang_slope
 
     # --- task-specific -------------------------------------------------------------------
     def grasp_pose(self, priv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -266,7 +270,7 @@ class _InsertionExpert(nn.Module):
         at_grasp = (d_3 < self.grasp_pos_tol) & (yaw_err < self.grasp_yaw_tol)
         missed = width < thick - 0.006  # fingers closed past the object
         # object held between the fingers (also accepts a grasp not yet flagged by contacts)
-        grasped = grasped_flag & (width > thick - 0.01)
+        grasped = grasped_flag & (width > thick - 0.01) & (width < thick + 0.01)
 
         # reach target: pre-grasp when not aligned, grasp when aligned above
         reach_p = torch.where(aligned_above[:, None], g_p, pre_p)
@@ -294,7 +298,9 @@ class _InsertionExpert(nn.Module):
         lat = torch.maximum(lat_c, lat_t)
         ang = torch.linalg.norm(quat_to_rotvec(c_q), dim=-1)
         inside = t_p[:, 0] > 0.0  # the tip has entered the hole
-        fine = (lat < self.fine_tol) & (ang < self.fine_ang_tol)
+        # the fine tolerance is needed at the face only: relax it with the tip's distance to the face
+        gap = (-t_p[:, 0]).clamp_min(0.0)
+        fine = (lat < self.fine_tol + self.fine_slope * gap) & (ang < self.fine_ang_tol + self.fine_ang_slope * gap)
         coarse = (lat < self.coarse_tol) & (ang < self.coarse_ang_tol)
         speed = torch.linalg.norm(lin_v, dim=-1)
         misaligned_inside = inside & ((lat_t > self.jam_tol) | (ang > self.jam_ang_tol))
@@ -303,7 +309,8 @@ class _InsertionExpert(nn.Module):
 
         near_x = -(tip + self.near_standoff)
         far_x = -(tip + self.far_standoff)
-        tx = torch.where(coarse, near_x, far_x)
+        # coarse: go to the near stand-off, but never retreat while outside (hold x, fix laterally)
+        tx = torch.where(coarse, torch.maximum(near_x, c_p[:, 0]), far_x)
         push = (fine & ~inside) | (inside & ~jammed)
         tx = torch.where(push, torch.full_like(tx, self.insert_target), tx)
         tx = torch.where(jammed, near_x, tx)
@@ -358,15 +365,21 @@ class _InsertionExpert(nn.Module):
         return action, phase
 
 
-def _top_grasp_quat(closing: Tensor, ref_y: Tensor) -> Tensor:
-    """TCP quaternion approaching straight down (z = -world z) with y along +-closing (the sign
-    closest to the current TCP y axis `ref_y`, the gripper being symmetric)."""
+def _top_grasp_quat(closing: Tensor, ref_y: Tensor, pref_x: Tensor | None = None) -> Tensor:
+    """TCP quaternion approaching straight down (z = -world z) with y along +-closing.
+
+    The gripper is symmetric under a half turn about z, so the sign of y is free: by default the
+    one closest to the current TCP y axis `ref_y` (least rotation); with `pref_x` the one whose TCP
+    x axis points along `pref_x` (the wrist camera sits on the TCP's +x side, the forearm on -x)."""
     z = torch.zeros_like(closing)
     z[:, 2] = -1.0
     y = closing.clone()
     y[:, 2] = 0.0
     y = _unit(y)
-    flip = (y * ref_y).sum(-1, keepdim=True) < 0
+    if pref_x is None:
+        flip = (y * ref_y).sum(-1, keepdim=True) < 0
+    else:
+        flip = (torch.cross(y, z, dim=-1) * pref_x).sum(-1, keepdim=True) < 0
     y = torch.where(flip, -y, y)
     x = torch.cross(y, z, dim=-1)
     m = torch.stack((x, y, z), dim=-1)  # columns
@@ -377,15 +390,24 @@ class PegInsertionExpert(_InsertionExpert):
     """Scripted expert for PegInsertionSide-v1 (grasp the peg behind its centre, insert the head)."""
 
     def __init__(
-        self, grasp_back: float = 0.05, min_grasp_back: float = 0.045, reach_radius: float = 0.78, **kwargs
+        self,
+        grasp_back: float = 0.05,
+        grasp_extra: float = 0.01,
+        min_grasp_back: float = 0.045,
+        reach_radius: float = 0.78,
+        wrist_away: bool = False,
+        **kwargs,
     ):
         kwargs.setdefault("gain_near", 4.0)
+        kwargs.setdefault("insert_step", 0.02)
         kwargs.setdefault("fine_tol", 0.0025)
         kwargs.setdefault("jam_tol", 0.003)
         super().__init__(**kwargs)
         self.grasp_back = grasp_back
+        self.grasp_extra = grasp_extra
         self.min_grasp_back = min_grasp_back
         self.reach_radius = reach_radius
+        self.wrist_away = wrist_away
 
     def grasp_pose(self, priv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         obj_p, obj_q = priv[:, 8:11], priv[:, 11:15]
@@ -399,7 +421,7 @@ class PegInsertionExpert(_InsertionExpert):
         px_h = px.clone()
         px_h[:, 2] = 0.0
         px_h = _unit(px_h)
-        back = torch.clamp(length / 2 + 0.01, min=self.grasp_back)
+        back = torch.minimum(torch.clamp(length / 2 + self.grasp_extra, min=self.grasp_back), length - 0.02)
         # far from the robot (top-down grasps fail IK beyond ~0.75 m): slide the grasp point along
         # the tail half toward the robot base
         base = obj_p.new_tensor(ROBOT_BASE_XY)
@@ -412,7 +434,7 @@ class PegInsertionExpert(_InsertionExpert):
         g_p[:, 2] = obj_p[:, 2]
         closing = torch.cross(torch.zeros_like(px_h) + torch.tensor([0.0, 0.0, 1.0]), px_h, dim=-1)
         tcp_y = quat_apply(priv[:, 3:7], ey)
-        g_q = _top_grasp_quat(closing, tcp_y)
+        g_q = _top_grasp_quat(closing, tcp_y, px_h if self.wrist_away else None)
         return g_p, g_q, 2 * radius
 
     def tip_length(self, priv: Tensor) -> Tensor:
@@ -424,7 +446,7 @@ class PlugChargerExpert(_InsertionExpert):
 
     PRONG_LENGTH = 0.016
 
-    def __init__(self, grasp_back: float = 0.0, **kwargs):
+    def __init__(self, grasp_back: float = 0.0, camera_away: bool = True, **kwargs):
         kwargs.setdefault("fine_tol", 0.0004)
         kwargs.setdefault("fine_ang_tol", 0.01)
         kwargs.setdefault("jam_tol", 0.001)
@@ -433,6 +455,7 @@ class PlugChargerExpert(_InsertionExpert):
         kwargs.setdefault("insert_target", 0.002)
         super().__init__(**kwargs)
         self.grasp_back = grasp_back
+        self.camera_away = camera_away
 
     def grasp_pose(self, priv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         obj_p, obj_q = priv[:, 8:11], priv[:, 11:15]
@@ -449,7 +472,7 @@ class PlugChargerExpert(_InsertionExpert):
         px = _unit(px)
         closing = torch.cross(torch.zeros_like(px) + torch.tensor([0.0, 0.0, 1.0]), px, dim=-1)
         tcp_y = quat_apply(priv[:, 3:7], ey)
-        g_q = _top_grasp_quat(closing, tcp_y)
+        g_q = _top_grasp_quat(closing, tcp_y, -px if self.camera_away else None)
         return g_p, g_q, 2 * half[:, 1]
 
     def tip_length(self, priv: Tensor) -> Tensor:

@@ -1,0 +1,40 @@
+# The paper's comparison on the lander: surrogate vs DDPM vs EDM teacher vs CSA vs CSA-dagger,
+# 10 seeds x 30 episodes, best alpha chosen on disjoint selection seeds (paper sec. 4, Table 1).
+#   python -m csa_lightning fit --config conf/lander_full.yaml
+# Shares run_dir and data with conf/lander.yaml, so the demo's checkpoints are reused and only the
+# DDPM baseline is added.
+seed: 0
+run_dir: runs/lander
+data:
+  path: data/lander
+  env: lander
+  expert: heuristic
+  num_transitions: 200000      # paper sec. 4.2
+  num_envs: 16
+stages:
+  teacher: {config: conf/lander/teacher.yaml, reuse: true}
+  forward: {config: conf/lander/forward.yaml, reuse: true}
+  student:
+    config: conf/lander/student.yaml
+    reuse: true
+    args:
+      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
+      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
+  ddpm:
+    config: conf/lander/ddpm.yaml
+    reuse: true
+    args: [--trainer.max_steps=6000, --data.batch_size=2048]   # predecessor: 30k x 4096; CPU budget
+evaluate:
+  pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
+  copilots: [none, ddpm, edm-teacher, csa, csa-joint]
+  alphas: [0.1, 0.2, 0.3, 0.4, 0.5, 0.7]
+  seeds: 10                    # the paper: 10 seeds x 30 episodes
+  episodes_per_seed: 30
+  selection_seeds: 2
+  out_dir: "{run_dir}/eval_full"
+calibrate:
+  pilots: [noisy, laggy, noised, slow]
+  eps_grid: [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+  episodes: 100
+  threshold: 50.0
+  out_dir: "{run_dir}/calibration"
