@@ -31,6 +31,26 @@ def register_env(name: str, factory: Callable[..., BatchedEnv], spec: Callable[.
     _ENVS[name] = (factory, spec)
 
 
+def _maniskill(task: str) -> tuple[Callable[..., BatchedEnv], Callable[..., EnvSpec]]:
+    """Lazy ManiSkill entries: importing this package must not import mani_skill / sapien."""
+
+    def factory(num_envs: int, **kwargs: Any) -> BatchedEnv:
+        from csa_lightning.envs.maniskill import ManiSkillBatchedEnv
+
+        return ManiSkillBatchedEnv(task, num_envs, **kwargs)
+
+    def spec(max_episode_steps: int | None = None, **_: Any) -> EnvSpec:
+        from csa_lightning.envs.maniskill import maniskill_spec
+
+        return maniskill_spec(task, max_episode_steps)
+
+    return factory, spec
+
+
+for _task in ("peg", "charger"):  # PegInsertionSide-v1, PlugCharger-v1 (see envs/maniskill.py)
+    register_env(_task, *_maniskill(_task))
+
+
 def available_envs() -> list[str]:
     return sorted(_ENVS)
 

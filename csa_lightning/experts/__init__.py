@@ -17,7 +17,18 @@ def register_expert(name: str, env_name: str, factory: Callable[..., TensorDictM
     _EXPERTS[(name, env_name)] = factory
 
 
-register_expert("sac", "lander", lambda path, **kw: __import__("csa_lightning.experts.learned", fromlist=["load_learned_expert"]).load_learned_expert(path, "lander", **kw))  # lazy: torchrl loads on first use
+def _learned_expert(env_name: str) -> Callable[..., TensorDictModule]:
+    """A trained RL expert checkpoint (`train-expert`), loaded lazily: `make_expert("sac", env, path=...)`."""
+
+    def load(path: str, **kwargs: Any) -> TensorDictModule:
+        from csa_lightning.experts.learned import load_learned_expert
+
+        return load_learned_expert(path, env_name, **kwargs)
+
+    return load
+
+
+register_expert("sac", "lander", _learned_expert("lander"))
 
 
 def available_experts() -> list[tuple[str, str]]:

@@ -29,6 +29,8 @@ Gains are higher near the target to beat the PD controller's lag (proportional g
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
@@ -164,6 +166,7 @@ class _InsertionExpert(nn.Module):
         approach_step: float = 0.03,
         fine_slope: float = 0.1,
         fine_ang_slope: float = 1.0,
+        inside_radius: float = 0.03,
     ):
         super().__init__()
         self.gain_far = gain_far
@@ -195,6 +198,7 @@ class _InsertionExpert(nn.Module):
         self.approach_step = approach_step
         self.fine_slope = fine_slope
         self.fine_ang_slope = fine_ang_slope
+        self.inside_radius = inside_radius
 
     # --- task-specific -------------------------------------------------------------------
     def grasp_pose(self, priv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -297,7 +301,7 @@ class _InsertionExpert(nn.Module):
         lat_t = torch.linalg.norm(t_p[:, 1:], dim=-1)
         lat = torch.maximum(lat_c, lat_t)
         ang = torch.linalg.norm(quat_to_rotvec(c_q), dim=-1)
-        inside = t_p[:, 0] > 0.0  # the tip has entered the hole
+        inside = (t_p[:, 0] > 0.0) & (lat_t < self.inside_radius)  # the tip has entered the hole
         # the fine tolerance is needed at the face only: relax it with the tip's distance to the face
         gap = (-t_p[:, 0]).clamp_min(0.0)
         fine = (lat < self.fine_tol + self.fine_slope * gap) & (ang < self.fine_ang_tol + self.fine_ang_slope * gap)
@@ -325,6 +329,10 @@ class _InsertionExpert(nn.Module):
         d_p = c_p.clone()
         d_p[:, 0] = c_p[:, 0] + dx
         d_p[:, 1:] = c_p[:, 1:] * (1.0 - k_lat[:, None])
+        # beside the hole / receptacle (past its face but off the axis): first back out along the
+        # axis without lateral motion
+        beside = (t_p[:, 0] > -self.near_standoff) & ~inside & (lat > self.coarse_tol)
+        d_p[:, 1:] = torch.where(beside[:, None], c_p[:, 1:], d_p[:, 1:])
         # desired object pose in the world: D = G * (d_p, identity)
         ident = torch.zeros_like(goal_q)
         ident[:, 0] = 1.0
@@ -446,16 +454,17 @@ class PlugChargerExpert(_InsertionExpert):
 
     PRONG_LENGTH = 0.016
 
-    def __init__(self, grasp_back: float = 0.0, camera_away: bool = True, **kwargs):
+    def __init__(self, grasp_back: float = 0.0, grasp_tilt: float = 0.26, **kwargs):
         kwargs.setdefault("fine_tol", 0.0004)
         kwargs.setdefault("fine_ang_tol", 0.01)
         kwargs.setdefault("jam_tol", 0.001)
         kwargs.setdefault("jam_ang_tol", 0.03)
         kwargs.setdefault("insert_step", 0.005)
         kwargs.setdefault("insert_target", 0.002)
+        kwargs.setdefault("inside_radius", 0.015)
         super().__init__(**kwargs)
         self.grasp_back = grasp_back
-        self.camera_away = camera_away
+        self.grasp_tilt = grasp_tilt
 
     def grasp_pose(self, priv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         obj_p, obj_q = priv[:, 8:11], priv[:, 11:15]
@@ -472,7 +481,15 @@ class PlugChargerExpert(_InsertionExpert):
         px = _unit(px)
         closing = torch.cross(torch.zeros_like(px) + torch.tensor([0.0, 0.0, 1.0]), px, dim=-1)
         tcp_y = quat_apply(priv[:, 3:7], ey)
-        g_q = _top_grasp_quat(closing, tcp_y, -px if self.camera_away else None)
+        g_q = _top_grasp_quat(closing, tcp_y)
+        if self.grasp_tilt:
+            # lean the hand (and its camera on the TCP's +x side, here toward the receptacle) back
+            half_t = 0.5 * self.grasp_tilt
+            tilt = g_q.new_tensor([math.cos(half_t), 0.0, math.sin(half_t), 0.0]).expand_as(g_q)
+            x_axis = quat_apply(g_q, ex)
+            sign = torch.where((x_axis * px).sum(-1, keepdim=True) >= 0, 1.0, -1.0)
+            tilt = torch.cat((tilt[:, :1], tilt[:, 1:] * sign), dim=-1)
+            g_q = quat_mul(g_q, tilt)
         return g_p, g_q, 2 * half[:, 1]
 
     def tip_length(self, priv: Tensor) -> Tensor:
