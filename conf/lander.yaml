@@ -12,13 +12,13 @@ data:                          # -> csa_lightning.datamodules.collect(...)
   num_envs: 16
 stages:
   teacher:                     # artefact: {run_dir}/teacher/checkpoints/last.ckpt
-    config: conf/lander/teacher.yaml
+    config: conf/stages/teacher.yaml
     reuse: true
   forward:                     # artefact: {run_dir}/forward/checkpoints/last.ckpt
-    config: conf/lander/forward.yaml
+    config: conf/stages/forward.yaml
     reuse: true
   student:                     # artefact: {run_dir}/student/checkpoints/best.ckpt (best rollout success)
-    config: conf/lander/student.yaml
+    config: conf/stages/student.yaml
     reuse: false
     args:
       - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt

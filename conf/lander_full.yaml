@@ -12,16 +12,16 @@ data:
   num_transitions: 200000      # paper sec. 4.2
   num_envs: 16
 stages:
-  teacher: {config: conf/lander/teacher.yaml, reuse: true}
-  forward: {config: conf/lander/forward.yaml, reuse: true}
+  teacher: {config: conf/stages/teacher.yaml, reuse: true}
+  forward: {config: conf/stages/forward.yaml, reuse: true}
   student:
-    config: conf/lander/student.yaml
+    config: conf/stages/student.yaml
     reuse: true
     args:
       - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
       - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
   ddpm:
-    config: conf/lander/ddpm.yaml
+    config: conf/stages/ddpm.yaml
     reuse: true
     args: [--trainer.max_steps=6000, --data.batch_size=2048]   # predecessor: 30k x 4096; CPU budget
 evaluate:

@@ -1,6 +1,6 @@
 """`python -m csa_lightning <subcommand>`.
 
-* `fit`, `validate`, `test`: LightningCLI over one stage config (e.g. conf/lander/teacher.yaml).
+* `fit`, `validate`, `test`: LightningCLI over one stage config (e.g. conf/stages/teacher.yaml).
   Given a *pipeline* config (a file with a top-level `stages:` key, e.g. conf/lander.yaml), `fit`
   runs the whole chain instead: collect -> teacher + forward model -> student -> evaluation table.
 * `collect`: build (or reuse) the expert dataset of a pipeline config.
@@ -33,8 +33,8 @@ subcommands:
 {own}
 Each subcommand takes --help and --print_config. Examples:
   python -m csa_lightning fit --config conf/lander.yaml                 # whole chain
-  python -m csa_lightning fit --config conf/lander/teacher.yaml         # one stage
-  python -m csa_lightning fit --config conf/lander/teacher.yaml --print_config
+  python -m csa_lightning fit --config conf/stages/teacher.yaml         # one stage
+  python -m csa_lightning fit --config conf/stages/teacher.yaml --print_config
   python -m csa_lightning collect --config conf/lander.yaml
   python -m csa_lightning evaluate --config conf/lander.yaml
 """

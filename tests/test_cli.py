@@ -85,7 +85,7 @@ def test_resume_continues_from_the_saved_step_with_the_ema_target(smoke):
 
 def test_teacher_trains_with_ddp_on_two_cpu_processes(smoke, tmp_path):
     proc = cli(
-        "fit", "--config", "conf/lander/teacher.yaml", "--data.path", str(smoke["data"]),
+        "fit", "--config", "conf/stages/teacher.yaml", "--data.path", str(smoke["data"]),
         "--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu",
         "--trainer.max_steps", "8", "--data.batch_size", "256", "--trainer.logger.init_args.save_dir", str(tmp_path),
         "--trainer.enable_progress_bar", "false",
@@ -98,7 +98,7 @@ def test_teacher_trains_with_ddp_on_two_cpu_processes(smoke, tmp_path):
 
 
 def test_unknown_config_keys_are_errors(tmp_path):
-    proc = cli("fit", "--config", "conf/lander/teacher.yaml", "--model.init_args.hiden_dim", "64", "--print_config")
+    proc = cli("fit", "--config", "conf/stages/teacher.yaml", "--model.init_args.hiden_dim", "64", "--print_config")
     assert proc.returncode != 0 and "hiden_dim" in proc.stderr
     bad = tmp_path / "bad.yaml"
     bad.write_text("seed: 0\nstagse: {}\nstages: {}\ndata: {path: x}\n")
@@ -113,12 +113,12 @@ def test_help_lists_subcommands_and_print_config_works():
     proc = cli("--help")
     for sub in ("fit", "validate", "test", "collect", "evaluate", "calibrate", "train-expert"):
         assert sub in proc.stdout
-    proc = cli("fit", "--config", "conf/lander/teacher.yaml", "--print_config")
+    proc = cli("fit", "--config", "conf/stages/teacher.yaml", "--print_config")
     assert proc.returncode == 0 and "csa_lightning.modules.EDMTeacher" in proc.stdout
     proc = cli("fit", "--config", "conf/lander.yaml", "--print_config")
     assert proc.returncode == 0 and "stages" in proc.stdout
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path):
-    proc = cli("fit", "--config", "conf/lander/teacher.yaml", "--data.path", str(tmp_path / "none"))
+    proc = cli("fit", "--config", "conf/stages/teacher.yaml", "--data.path", str(tmp_path / "none"))
     assert proc.returncode != 0 and "Collect it first" in proc.stderr

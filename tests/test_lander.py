@@ -207,6 +207,8 @@ def test_registries():
     with pytest.raises(ValueError, match="lander"):
         env_spec("nope")
     with pytest.raises(ValueError, match="heuristic"):
+        make_expert("nope", "lander")
+    with pytest.raises(ValueError, match="needs its checkpoint"):
         make_expert("sac", "lander")
     module = make_expert("heuristic", "lander", min_hover_alt=0.5)
     assert module.in_keys == ["observation", "goal"] and module.out_keys == ["action"]

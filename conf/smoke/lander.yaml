@@ -11,15 +11,15 @@ data:
   num_envs: 8
 stages:
   teacher:
-    config: conf/lander/teacher.yaml
+    config: conf/stages/teacher.yaml
     reuse: true
     args: [--trainer.max_steps=1000, --data.batch_size=1024, --trainer.check_val_every_n_epoch=20]
   forward:
-    config: conf/lander/forward.yaml
+    config: conf/stages/forward.yaml
     reuse: true
     args: [--trainer.max_steps=300, --data.batch_size=1024, --trainer.check_val_every_n_epoch=20]
   student:
-    config: conf/lander/student.yaml
+    config: conf/stages/student.yaml
     reuse: false
     args:
       - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt

@@ -18,7 +18,7 @@ from lightning.pytorch.callbacks import Callback
 from csa_lightning.envs import make_batched_env
 from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
 from csa_lightning.experts import make_expert
-from csa_lightning.pilots import make_pilot
+from csa_lightning.pilots import DEFAULT_EPS, make_pilot
 
 SCORE = "charts/rollout_success"
 
@@ -26,9 +26,9 @@ SCORE = "charts/rollout_success"
 class RolloutCallback(Callback):
     def __init__(
         self,
-        env: str = "lander",
-        expert: str = "heuristic",
-        pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: the paper's lander eps
+        env: str | None = None,  # default: the dataset's env (TransitionDataModule metadata)
+        expert: str | None = None,  # default: the expert that collected the dataset
+        pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: DEFAULT_EPS[env]
         alphas: Sequence[float] = (0.2, 0.3, 0.4),
         episodes: int = 20,
         joint: Sequence[bool] = (False, True),
@@ -38,20 +38,37 @@ class RolloutCallback(Callback):
     ) -> None:
         super().__init__()
         self.env_name, self.expert_name = env, expert
-        self.pilots = dict(pilots if pilots is not None else {"noisy": 0.30, "laggy": 0.85, "noised": 0.45, "slow": 0.47})
+        self.pilots = dict(pilots) if pilots is not None else None
         self.alphas = [float(a) for a in alphas]
         self.episodes = episodes
         self.joint = list(joint)
         self.seed = seed
-        self.env_kwargs, self.expert_kwargs = dict(env_kwargs or {}), dict(expert_kwargs or {})
+        self.env_kwargs = dict(env_kwargs) if env_kwargs is not None else None
+        self.expert_kwargs = dict(expert_kwargs) if expert_kwargs is not None else None
         self._env = None
         self._expert = None
         self._surrogate: dict[str, dict[str, float]] = {}
 
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """Fill what the config left out from the dataset's metadata (the env and expert it came from)."""
+        meta = getattr(trainer.datamodule, "metadata", None) or {}
+        self.env_name = self.env_name or meta.get("env")
+        self.expert_name = self.expert_name or meta.get("expert")
+        if self.env_name is None or self.expert_name is None:
+            raise ValueError("RolloutCallback needs env and expert: set them, or train on a TransitionDataModule dataset")
+        if self.env_kwargs is None:
+            self.env_kwargs = dict(meta.get("env_kwargs") or {}) if meta.get("env") == self.env_name else {}
+        if self.expert_kwargs is None:
+            self.expert_kwargs = dict(meta.get("expert_kwargs") or {}) if meta.get("expert") == self.expert_name else {}
+        if self.pilots is None:
+            if self.env_name not in DEFAULT_EPS:
+                raise ValueError(f"no default pilot eps for env {self.env_name!r}: set RolloutCallback.pilots")
+            self.pilots = dict(DEFAULT_EPS[self.env_name])
+
     def _setup(self) -> None:
         if self._env is None:
-            self._env = make_batched_env(self.env_name, self.episodes, **self.env_kwargs)
-            self._expert = make_expert(self.expert_name, self.env_name, **self.expert_kwargs)
+            self._env = make_batched_env(self.env_name, self.episodes, **(self.env_kwargs or {}))
+            self._expert = make_expert(self.expert_name, self.env_name, **(self.expert_kwargs or {}))
 
     def run(self, pl_module: L.LightningModule) -> dict[str, float]:
         """All rollouts for the current weights; returns flat metrics (also usable outside training)."""

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import platform
 import shutil
 import tempfile
 import time
@@ -26,27 +25,11 @@ from tqdm.auto import tqdm
 from csa_lightning.envs import env_spec, make_batched_env
 from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
 from csa_lightning.experts import make_expert
+from csa_lightning.versions import library_versions
 
 log = logging.getLogger(__name__)
 METADATA = "metadata.json"
 DATASET_FORMAT = 1
-
-
-def library_versions() -> dict[str, str]:
-    import gymnasium
-    import lightning
-    import tensordict
-    import torchrl
-
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "lightning": lightning.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "gymnasium": gymnasium.__version__,
-        "numpy": np.__version__,
-    }
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any] | None:

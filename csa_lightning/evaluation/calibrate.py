@@ -15,19 +15,15 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from csa_lightning.envs import env_spec, make_batched_env
-from csa_lightning.evaluation.protocol import atomic_save_figure, atomic_write_json, derived_seed, library_versions, new_figure
+from csa_lightning.evaluation.protocol import atomic_save_figure, atomic_write_json, derived_seed, new_figure
 from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
 from csa_lightning.experts import make_expert
-from csa_lightning.pilots import make_pilot
+from csa_lightning.pilots import PAPER_EPS, make_pilot
+from csa_lightning.versions import library_versions
 
 CALIBRATION_SEED_OFFSET = 900_000_000  # evaluation uses 1_000_000 + seed * 100_000 + i, collection starts at 0
 
 # Table "Surrogate Flaw Parameters" of the paper (its experts; ours differ, hence calibration)
-PAPER_EPS: dict[str, dict[str, float]] = {
-    "lander": {"laggy": 0.85, "noisy": 0.30, "noised": 0.45, "slow": 0.47},
-    "peg": {"laggy": 0.80, "noisy": 0.15, "noised": 0.20, "slow": 0.65},
-    "charger": {"laggy": 0.60, "noisy": 0.15, "noised": 0.10, "slow": 0.40},
-}
 
 
 def first_below(eps: Sequence[float], success: Sequence[float], threshold: float) -> float | None:

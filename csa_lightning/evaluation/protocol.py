@@ -22,7 +22,6 @@ import os
 import platform
 import tempfile
 import zlib
-from importlib import metadata
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -33,6 +32,7 @@ from csa_lightning.envs import env_spec, make_batched_env
 from csa_lightning.evaluation.rollout import RolloutResult, evaluation_seeds, rollout
 from csa_lightning.experts import make_expert
 from csa_lightning.pilots import make_pilot
+from csa_lightning.versions import library_versions
 
 NONE = "none"
 LATENCY_FIELDS = ("latency_ms_mean", "latency_ms_std")
@@ -65,17 +65,6 @@ def copilot_seed(seed: int, copilot: str, alpha: float) -> int:
 
 
 # --- environment facts ------------------------------------------------------------------------
-def library_versions() -> dict[str, str]:
-    versions = {}
-    for name in ("torch", "lightning", "torchrl", "gymnasium", "numpy"):
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    versions["python"] = platform.python_version()
-    return versions
-
-
 def device_info(device_name: str) -> dict[str, Any]:
     info: dict[str, Any] = {"name": device_name, "torch_num_threads": torch.get_num_threads()}
     if device_name.startswith("cuda") and torch.cuda.is_available():

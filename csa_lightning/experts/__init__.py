@@ -20,7 +20,12 @@ def register_expert(name: str, env_name: str, factory: Callable[..., TensorDictM
 def _learned_expert(env_name: str) -> Callable[..., TensorDictModule]:
     """A trained RL expert checkpoint (`train-expert`), loaded lazily: `make_expert("sac", env, path=...)`."""
 
-    def load(path: str, **kwargs: Any) -> TensorDictModule:
+    def load(path: str | None = None, **kwargs: Any) -> TensorDictModule:
+        if path is None:
+            raise ValueError(
+                f"a learned expert for {env_name!r} needs its checkpoint: pass expert_kwargs: {{path: <out_dir>/expert.pt}} "
+                "(train one with `python -m csa_lightning train-expert --config ...`)"
+            )
         from csa_lightning.experts.learned import load_learned_expert
 
         return load_learned_expert(path, env_name, **kwargs)
@@ -29,6 +34,24 @@ def _learned_expert(env_name: str) -> Callable[..., TensorDictModule]:
 
 
 register_expert("sac", "lander", _learned_expert("lander"))
+register_expert("ppo", "lander", _learned_expert("lander"))
+
+
+def _scripted_maniskill(task: str) -> Callable[..., TensorDictModule]:
+    """ManiSkill's closed-loop scripted experts (privileged state), imported only when used."""
+
+    def make(**kwargs: Any) -> TensorDictModule:
+        from csa_lightning.experts.maniskill_scripted import make_maniskill_scripted_expert
+
+        return make_maniskill_scripted_expert(task, **kwargs)
+
+    return make
+
+
+for _task in ("peg", "charger"):
+    register_expert("scripted", _task, _scripted_maniskill(_task))
+    register_expert("sac", _task, _learned_expert(_task))
+    register_expert("ppo", _task, _learned_expert(_task))
 
 
 def available_experts() -> list[tuple[str, str]]:

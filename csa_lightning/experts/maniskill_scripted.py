@@ -1,30 +1,43 @@
 """Closed-loop scripted experts for the ManiSkill tasks, acting from privileged simulator state.
 
 `PegInsertionExpert` (PegInsertionSide-v1) and `PlugChargerExpert` (PlugCharger-v1) map
-``(observation, goal, privileged) -> action`` for a batch, where ``privileged`` is the float32[B, 34]
+``(observation, goal, privileged) -> action`` for a batch, where ``privileged`` is the float32[B, 40]
 layout documented in `csa_lightning.envs.maniskill` (TCP pose, gripper opening, object pose,
-object goal pose, hole pose, object size, clearance, is_grasped). ``observation`` / ``goal`` are
-accepted for interface compatibility and not used.
+object goal pose, hole pose, object size, clearance, is_grasped, TCP velocities). ``observation``
+and ``goal`` are accepted for interface compatibility and not used. Pure torch, batched, no Python
+loop over envs (works on CUDA tensors too); `act()` also returns the inferred phase per env.
 
-Actions are ``pd_ee_delta_pose``: ``a[:3]`` in [-1, 1] moves the TCP by ``0.1 * a`` metres in the
-world (== robot base) frame; ``a[3:6]`` rotates it by the XYZ Euler angles ``-0.1 * a`` (note the
-sign) applied in the world frame (``q_new = dq * q``); ``a[6]`` is the gripper (+1 open, -1 closed).
+Actions are ``pd_ee_delta_pose``: ``a[:3]`` in [-1, 1] moves the TCP target by ``0.1 * a`` metres
+in the world (== robot base) frame; ``a[3:6]`` rotates it by the XYZ Euler angles ``-0.1 * a``
+(note the sign) in the world frame (``q_new = dq * q``); ``a[6]`` is the gripper (+1 open, -1
+closed). The PD-driven arm reaches only ~40 % of a commanded delta per step (~0.04 m or
+~0.04 rad per step at saturation), which bounds the episode length (~50 steps).
 
-No state is stored between calls: every call infers the phase from the current state, so the
-expert can take over from any state (surrogate pilots call it after corrupted actions):
+No state is stored between calls: every call infers the phase (`PHASES`) from the current state,
+so the expert can take over from any state (surrogate pilots call it after corrupted actions):
 
-1. object not grasped: move the open gripper above the grasp point (pre-grasp, 8 cm above),
-   rising first when low and far; descend once aligned in x, y and yaw; close once at the grasp
-   point; if the fingers closed past the object (missed), open and retry.
-2. object grasped: lift it (pure lift while it is near the table), then move it with the
-   *measured* object-in-hand transform (``T_target = D * P^-1 * T`` for a desired object pose D)
-   to a far stand-off in front of the hole on its axis, then a near stand-off, then push in along
-   the axis once the tip and the body are laterally aligned within a fine tolerance.
-3. jammed: when the tip is inside the hole but laterally / angularly off by more than the
-   clearance allows, back off to the near stand-off and re-align.
+1. not grasped: ``reach`` the pre-grasp 8 cm above the grasp point (rising first when low and
+   off target), yaw-aligned, gripper open; ``descend`` once above it (the xy tolerance shrinks with
+   height, so there is no descend / reach toggling); ``close`` at the grasp point; when the
+   fingers closed past the object (missed), open and retry.
+   Peg: top-down grasp behind the centre (max(5 cm, L/2 + 1 cm) toward the tail; slid toward the
+   robot when the grasp point is farther than 0.78 m from the base, where top-down IK fails).
+   Charger: top-down grasp of the base centre, the hand tilted 15 deg back about the finger axis
+   (otherwise the hand / wrist camera hits the floating receptacle).
+2. grasped: ``slow_lift`` (first 8 mm straight up, no rotation, so the object does not slip),
+   ``lift`` (up to the goal height while low and far), then move the object with the *measured*
+   object-in-hand transform (``T_target = D * P^-1 * T`` for a desired object pose ``D``) to a
+   ``far_standoff`` on the hole axis, then a ``near_standoff`` (never retreating while outside),
+   then ``push`` along the axis (fast up to the face, then ``insert_step`` per step) once the tip
+   and the body are laterally / angularly aligned (tolerance relaxed with the distance to the
+   face). Lateral errors get a gain scheduled from ``gain_far`` (>= 2 cm) to ``gain_near`` (0)
+   to beat the PD controller's lag.
+3. ``back_off``: when the tip is inside the hole but off-axis beyond the clearance, or stalled
+   (TCP speed < 5 mm/s short of the target), retreat to the near stand-off and re-align.
 
-Gains are higher near the target to beat the PD controller's lag (proportional gain scheduled from
-``gain_far`` at >= 2 cm to ``gain_near`` at 0).
+Clean-expert results (100 seeded episodes, seeds 0-99 / 100-199, physx_cpu): peg 99 % / 98 %
+(~53 steps), charger 100 % / 100 % (~49 steps). Known peg failures: the forearm (panda_link5)
+touching a tall box on low holes, or the peg slipping in the fingers.
 """
 
 from __future__ import annotations
@@ -199,6 +212,10 @@ class _InsertionExpert(nn.Module):
         self.fine_slope = fine_slope
         self.fine_ang_slope = fine_ang_slope
         self.inside_radius = inside_radius
+
+    def extra_repr(self) -> str:
+        keys = ("gain_near", "rot_gain_near", "fine_tol", "fine_ang_tol", "insert_step", "pregrasp_height")
+        return ", ".join(f"{k}={getattr(self, k)}" for k in keys)
 
     # --- task-specific -------------------------------------------------------------------
     def grasp_pose(self, priv: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -1,5 +1,5 @@
 # Forward model Phi(s, a) -> s_n (stage 2 of conf/lander.yaml): CSA-dagger's intent at inference.
-# Alone:  python -m csa_lightning fit --config conf/lander/forward.yaml
+# Alone:  python -m csa_lightning fit --config conf/stages/forward.yaml
 seed_everything: 0
 model:
   class_path: csa_lightning.modules.ForwardModel

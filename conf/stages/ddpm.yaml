@@ -1,5 +1,5 @@
 # The DDPM partial-diffusion baseline of "To the Noise and Back" (Yoneda et al. 2023).
-# Alone:  python -m csa_lightning fit --config conf/lander/ddpm.yaml
+# Alone:  python -m csa_lightning fit --config conf/stages/ddpm.yaml
 seed_everything: 0
 model:
   class_path: csa_lightning.modules.DDPMBaseline

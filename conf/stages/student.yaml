@@ -1,5 +1,5 @@
 # Consistency student distilled from the teacher (stage 3 of conf/lander.yaml).
-# Alone:  python -m csa_lightning fit --config conf/lander/student.yaml \
+# Alone:  python -m csa_lightning fit --config conf/stages/student.yaml \
 #           --model.init_args.teacher_checkpoint runs/lander/teacher/checkpoints/last.ckpt \
 #           --model.init_args.forward_checkpoint runs/lander/forward/checkpoints/last.ckpt
 seed_everything: 0
@@ -30,10 +30,7 @@ trainer:
     init_args: {save_dir: runs/lander, name: student, version: "", default_hp_metric: false}
   callbacks:
     - class_path: csa_lightning.callbacks.RolloutCallback
-      init_args:
-        env: lander
-        expert: heuristic
-        pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. table "Surrogate Flaw Parameters"
+      init_args:               # env and expert: those of the dataset; pilots: DEFAULT_EPS[env] (paper's on the lander)
         alphas: [0.2, 0.3, 0.4]
         episodes: 20
         seed: 0

@@ -1,5 +1,5 @@
 # EDM teacher on the lander expert dataset (stage 1 of conf/lander.yaml).
-# Alone:  python -m csa_lightning fit --config conf/lander/teacher.yaml   (after `collect`)
+# Alone:  python -m csa_lightning fit --config conf/stages/teacher.yaml   (after `collect`)
 seed_everything: 0
 model:
   class_path: csa_lightning.modules.EDMTeacher
