@@ -37,3 +37,16 @@ calibrate:                     # python -m csa_lightning calibrate --config conf
   episodes: 100
   threshold: 50.0              # report the eps where success first drops below 50 %
   out_dir: "{run_dir}/calibration"
+train_expert:                  # python -m csa_lightning train-expert --config conf/lander.yaml
+  algorithm: sac               # paper sec. 4.2: SAC for the lander
+  env: lander
+  out_dir: "{run_dir}/expert_sac"
+  total_frames: 2000000        # predecessor: 2-3M env steps; 92 % success was reached at 320K here
+  hidden_sizes: [128, 128]     # predecessor: 2x128 MLPs (2x256 also used)
+  batch_size: 512
+  utd_ratio: 0.5
+  lr: 5.0e-4
+  tau: 0.01
+  eval_episodes: 300
+# To collect with the trained SAC expert instead of the heuristic:
+#   data: {expert: sac, expert_kwargs: {path: runs/lander/expert_sac/expert.pt}, ...}

@@ -264,5 +264,5 @@ def run_subcommand(command: str, args: Sequence[str]) -> None:
 
 
 def _print(pipe: Pipeline) -> None:
-    resolved = dict(pipe.cfg, seed=pipe.seed, run_dir=pipe.run_dir, data=pipe.data)
+    resolved = dict(pipe.format(dict(pipe.cfg)), seed=pipe.seed, run_dir=pipe.run_dir, data=pipe.data)
     yaml.safe_dump(resolved, sys.stdout, sort_keys=False)

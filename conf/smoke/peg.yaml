@@ -12,6 +12,8 @@ data:
   num_transitions: 1500          # ~30 successful episodes of ~53 steps
   num_envs: 4
   frames_per_env: 100
+  env_kwargs:                    # shorter than the task's 200 steps (the expert needs ~50):
+    max_episode_steps: 100       # failing smoke rollouts end sooner
 stages:
   teacher:
     config: conf/stages/teacher.yaml
@@ -33,12 +35,13 @@ stages:
       - --trainer.max_epochs=40
       - --trainer.check_val_every_n_epoch=40
       # the student config's RolloutCallback (4 pilots x 2 variants x 3 alphas x 20 episodes) replaced
-      # by one pilot x 2 variants x 1 alpha x 2 episodes (the list is replaced as a whole)
+      # by one pilot x 2 variants x 1 alpha x 2 episodes (the list is replaced as a whole; braces are
+      # doubled because the pipeline str.format()s every arg for {run_dir} / {seed} / {data_path})
       - >-
         --trainer.callbacks=[
-        {class_path: csa_lightning.callbacks.RolloutCallback, init_args: {pilots: {noisy: 0.10}, alphas: [0.4], episodes: 2, seed: 0}},
-        {class_path: lightning.pytorch.callbacks.ModelCheckpoint, init_args: {monitor: charts/rollout_success, mode: max, filename: best, save_last: true, save_top_k: 1, enable_version_counter: false}},
-        {class_path: lightning.pytorch.callbacks.LearningRateMonitor, init_args: {logging_interval: step}}]
+        {{class_path: csa_lightning.callbacks.RolloutCallback, init_args: {{pilots: {{noisy: 0.10}}, alphas: [0.4], episodes: 2, seed: 0}}}},
+        {{class_path: lightning.pytorch.callbacks.ModelCheckpoint, init_args: {{monitor: charts/rollout_success, mode: max, filename: best, save_last: true, save_top_k: 1, enable_version_counter: false}}}},
+        {{class_path: lightning.pytorch.callbacks.LearningRateMonitor, init_args: {{logging_interval: step}}}}]
 evaluate:
   pilots: {noisy: 0.10}
   copilots: [none, csa, csa-joint]

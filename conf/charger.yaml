@@ -1,0 +1,50 @@
+# The full CSA chain on ManiSkill 3 PlugCharger-v1 ("charger"; physx_cpu, state obs 46, action 7).
+#   python -m csa_lightning fit --config conf/charger.yaml
+#   python -m csa_lightning evaluate --config conf/charger.yaml --seeds 10 --episodes_per_seed 30   (the paper's protocol)
+#   python -m csa_lightning calibrate --config conf/charger.yaml                                    (surrogate eps sweep)
+# Stages run in order; a stage whose checkpoint exists is reused when `reuse: true`
+# (`--force teacher,forward` retrains). One seed fixes collection, training and evaluation.
+# CPU cost (2 cores): collection ~25-40 transitions/s (charger resets are cheap), i.e. hours
+# for 200K; see the report in tests/test_maniskill_pipeline.py's docstring for measured numbers.
+seed: 0
+run_dir: runs/charger
+data:                          # -> csa_lightning.datamodules.collect(...)
+  path: data/charger
+  env: charger
+  expert: scripted             # closed-loop scripted expert on privileged state (~100 % success, ~49 steps)
+  num_transitions: 200000      # paper sec. 4.2: 200K transitions per simulated task
+  num_envs: 16
+  env_kwargs:
+    max_episode_steps: 300     # the paper's charger time limit (csa_lightning/envs/maniskill.py; ManiSkill registers 200)
+stages:
+  teacher:                     # artefact: {run_dir}/teacher/checkpoints/last.ckpt
+    config: conf/stages/teacher.yaml
+    reuse: true
+  forward:                     # artefact: {run_dir}/forward/checkpoints/last.ckpt
+    config: conf/stages/forward.yaml
+    reuse: true
+  student:                     # artefact: {run_dir}/student/checkpoints/best.ckpt (best rollout success)
+    config: conf/stages/student.yaml
+    reuse: false
+    args:
+      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
+      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
+      # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 300 steps
+      # (DEFAULT_EPS["charger"]): ~0.5 h on CPU, so validate twice (2000 steps ~ 20 epochs of 200K)
+evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
+  # calibrated for our scripted expert (DEFAULT_EPS["charger"] in csa_lightning/pilots/__init__.py);
+  # the paper's eps (noisy 0.15, laggy 0.60, noised 0.10, slow 0.40) assume its own expert
+  pilots: {noisy: 0.10, laggy: LAGGY, noised: NOISED, slow: SLOW}
+  copilots: [none, csa, csa-joint]
+  alphas: [0.2, 0.4, 0.6]      # reduced grid for CPU; widen with --alphas 0.1,0.2,...,1.0
+  seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)
+  episodes_per_seed: 10
+  selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
+  out_dir: "{run_dir}/eval"
+calibrate:                     # python -m csa_lightning calibrate --config conf/charger.yaml
+  pilots: [noisy, laggy, noised, slow]
+  eps_grid: [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.85, 0.95]
+  episodes: 20
+  threshold: 30.0              # report the eps where success first drops below 30 % (paper: charger 17-32 %)
+  env_kwargs: {max_episode_steps: 300}
+  out_dir: "{run_dir}/calibration"

@@ -1,0 +1,50 @@
+# The full CSA chain on ManiSkill 3 PegInsertionSide-v1 ("peg"; physx_cpu, state obs 43, action 7).
+#   python -m csa_lightning fit --config conf/peg.yaml
+#   python -m csa_lightning evaluate --config conf/peg.yaml --seeds 10 --episodes_per_seed 30   (the paper's protocol)
+#   python -m csa_lightning calibrate --config conf/peg.yaml                                    (surrogate eps sweep)
+# Stages run in order; a stage whose checkpoint exists is reused when `reuse: true`
+# (`--force teacher,forward` retrains). One seed fixes collection, training and evaluation.
+# CPU cost (2 cores): collection ~25-40 transitions/s (peg resets rebuild the scene), i.e. hours
+# for 200K; see the report in tests/test_maniskill_pipeline.py's docstring for measured numbers.
+seed: 0
+run_dir: runs/peg
+data:                          # -> csa_lightning.datamodules.collect(...)
+  path: data/peg
+  env: peg
+  expert: scripted             # closed-loop scripted expert on privileged state (~99 % success, ~53 steps)
+  num_transitions: 200000      # paper sec. 4.2: 200K transitions per simulated task
+  num_envs: 16
+  env_kwargs:
+    max_episode_steps: 200     # the paper's peg time limit (csa_lightning/envs/maniskill.py; ManiSkill registers 100)
+stages:
+  teacher:                     # artefact: {run_dir}/teacher/checkpoints/last.ckpt
+    config: conf/stages/teacher.yaml
+    reuse: true
+  forward:                     # artefact: {run_dir}/forward/checkpoints/last.ckpt
+    config: conf/stages/forward.yaml
+    reuse: true
+  student:                     # artefact: {run_dir}/student/checkpoints/best.ckpt (best rollout success)
+    config: conf/stages/student.yaml
+    reuse: false
+    args:
+      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
+      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
+      # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 200 steps
+      # (DEFAULT_EPS["peg"]): ~0.5 h on CPU, so validate twice (2000 steps ~ 20 epochs of 200K)
+evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
+  # calibrated for our scripted expert (DEFAULT_EPS["peg"] in csa_lightning/pilots/__init__.py);
+  # the paper's eps (noisy 0.15, laggy 0.80, noised 0.20, slow 0.65) assume its own expert
+  pilots: {noisy: 0.10, laggy: LAGGY, noised: NOISED, slow: SLOW}
+  copilots: [none, csa, csa-joint]
+  alphas: [0.2, 0.4, 0.6]      # reduced grid for CPU; widen with --alphas 0.1,0.2,...,1.0
+  seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)
+  episodes_per_seed: 10
+  selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
+  out_dir: "{run_dir}/eval"
+calibrate:                     # python -m csa_lightning calibrate --config conf/peg.yaml
+  pilots: [noisy, laggy, noised, slow]
+  eps_grid: [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.85, 0.95]
+  episodes: 20
+  threshold: 30.0              # report the eps where success first drops below 30 % (paper: peg 20-40 %)
+  env_kwargs: {max_episode_steps: 200}
+  out_dir: "{run_dir}/calibration"
