@@ -4,8 +4,9 @@
 #   python -m csa_lightning calibrate --config conf/peg.yaml                                    (surrogate eps sweep)
 # Stages run in order; a stage whose checkpoint exists is reused when `reuse: true`
 # (`--force teacher,forward` retrains). One seed fixes collection, training and evaluation.
-# CPU cost (2 cores): collection ~25-40 transitions/s (peg resets rebuild the scene), i.e. hours
-# for 200K; see the report in tests/test_maniskill_pipeline.py's docstring for measured numbers.
+# CPU cost (physx_cpu, one process, CSA_NUM_THREADS=1; measured on the 2-core dev VM): collection
+# ~120 transitions/s with 16 envs (20K in 166 s), so 200K takes ~30 min; when the cores are
+# shared with other jobs (load ~6) it fell to 10-20 transitions/s (3-5 h for 200K).
 seed: 0
 run_dir: runs/peg
 data:                          # -> csa_lightning.datamodules.collect(...)
@@ -30,11 +31,12 @@ stages:
       - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
       - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
       # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 200 steps
-      # (DEFAULT_EPS["peg"]): ~0.5 h on CPU, so validate twice (2000 steps ~ 20 epochs of 200K)
+      # (DEFAULT_EPS["peg"]): ~10 min on 2 idle cores; the stage config validates every 10 epochs, i.e.
+      # twice in its 2000 steps (~20 epochs of 200K at batch 2048)
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   # calibrated for our scripted expert (DEFAULT_EPS["peg"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.80, noised 0.20, slow 0.65) assume its own expert
-  pilots: {noisy: 0.10, laggy: LAGGY, noised: NOISED, slow: SLOW}
+  pilots: {noisy: 0.10, laggy: 0.60, noised: 0.08, slow: 0.68}
   copilots: [none, csa, csa-joint]
   alphas: [0.2, 0.4, 0.6]      # reduced grid for CPU; widen with --alphas 0.1,0.2,...,1.0
   seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)

@@ -17,6 +17,7 @@ import inspect
 import json
 import logging
 import os
+import re
 import shutil
 import sys
 import time
@@ -27,6 +28,7 @@ import yaml
 
 log = logging.getLogger("csa_lightning")
 
+PLACEHOLDER = re.compile(r"\{(run_dir|seed|data_path)\}")
 PIPELINE_KEYS = {"seed", "run_dir", "data", "stages", "evaluate", "calibrate", "train_expert"}
 STAGE_KEYS = {"config", "reuse", "args", "checkpoint"}
 
@@ -85,8 +87,10 @@ class Pipeline:
             self.stages[name] = stage
 
     def format(self, value: Any) -> Any:
+        """Substitute {run_dir}, {seed} and {data_path}; other braces (YAML / JSON values) pass through."""
         if isinstance(value, str):
-            return value.format(run_dir=self.run_dir, seed=self.seed, data_path=self.data.get("path", ""))
+            fields = {"run_dir": self.run_dir, "seed": str(self.seed), "data_path": str(self.data.get("path", ""))}
+            return PLACEHOLDER.sub(lambda m: fields[m.group(1)], value)
         if isinstance(value, list):
             return [self.format(v) for v in value]
         if isinstance(value, dict):

@@ -35,13 +35,12 @@ stages:
       - --trainer.max_epochs=40
       - --trainer.check_val_every_n_epoch=40
       # the student config's RolloutCallback (4 pilots x 2 variants x 3 alphas x 20 episodes) replaced
-      # by one pilot x 2 variants x 1 alpha x 2 episodes (the list is replaced as a whole; braces are
-      # doubled because the pipeline str.format()s every arg for {run_dir} / {seed} / {data_path})
+      # by one pilot x 2 variants x 1 alpha x 2 episodes (the list is replaced as a whole)
       - >-
         --trainer.callbacks=[
-        {{class_path: csa_lightning.callbacks.RolloutCallback, init_args: {{pilots: {{noisy: 0.10}}, alphas: [0.4], episodes: 2, seed: 0}}}},
-        {{class_path: lightning.pytorch.callbacks.ModelCheckpoint, init_args: {{monitor: charts/rollout_success, mode: max, filename: best, save_last: true, save_top_k: 1, enable_version_counter: false}}}},
-        {{class_path: lightning.pytorch.callbacks.LearningRateMonitor, init_args: {{logging_interval: step}}}}]
+        {class_path: csa_lightning.callbacks.RolloutCallback, init_args: {pilots: {noisy: 0.10}, alphas: [0.4], episodes: 2, seed: 0}},
+        {class_path: lightning.pytorch.callbacks.ModelCheckpoint, init_args: {monitor: charts/rollout_success, mode: max, filename: best, save_last: true, save_top_k: 1, enable_version_counter: false}},
+        {class_path: lightning.pytorch.callbacks.LearningRateMonitor, init_args: {logging_interval: step}}]
 evaluate:
   pilots: {noisy: 0.10}
   copilots: [none, csa, csa-joint]

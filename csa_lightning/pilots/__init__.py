@@ -29,6 +29,20 @@ PAPER_EPS: dict[str, dict[str, float]] = {
 # heuristic's bare surrogates land close to the paper's), calibrated values on the ManiSkill tasks,
 # whose scripted experts are far more noise-sensitive (see `calibrate` and the task configs).
 DEFAULT_EPS: dict[str, dict[str, float]] = {task: dict(eps) for task, eps in PAPER_EPS.items()}
+# Calibrated for our scripted experts (csa_lightning/experts/maniskill_scripted.py): each bare
+# surrogate's success lands where the paper's does (peg 20-40 %, charger 17-32 %). Measured with the
+# episode / pilot seeds of `csa_lightning.evaluation.calibrate.calibrate(env, "scripted", [pilot],
+# eps_grid, episodes=20, seed=0, ...)` (== `python -m csa_lightning calibrate --config conf/<task>.yaml`
+# at those grid points), physx_cpu, 200 / 300-step limits; success % at each eps (20 episodes):
+#   peg  noisy  0.05: 90, 0.10: 35, 0.20: 0       noised 0.02: 100, 0.05: 75, 0.08: 30, 0.10: 10
+#        laggy  0.50: 70, 0.60: 30, 0.70: 5       slow   0.65: 55, 0.68: 30, 0.70: 20, 0.85: 0
+DEFAULT_EPS["peg"] = {"laggy": 0.60, "noisy": 0.10, "noised": 0.08, "slow": 0.68}
+#   charger  noisy  0.05: 55, 0.10: 30, 0.20: 5   noised 0.03: 95, 0.04: 60, 0.045: 35, 0.0475: 40, 0.05: 15, 0.10: 0
+#            laggy  0.50: 70, 0.60: 45, 0.65: 35, 0.66: 40, 0.68: 10, 0.70: 15, 0.85: 0
+#            slow   0.70: 100, 0.75: 85, 0.77: 50, 0.78: 35, 0.79: 15, 0.80: 0
+#   and with episodes=40 near the choice: noised 0.0475: 38, 0.05: 28; laggy 0.65: 35, 0.67: 20,
+#   0.68: 10; slow 0.78: 25
+DEFAULT_EPS["charger"] = {"laggy": 0.67, "noisy": 0.10, "noised": 0.05, "slow": 0.78}
 
 
 class Pilot:
