@@ -5,7 +5,6 @@ import lightning as L
 import pytest
 import torch
 
-from csa_lightning.diffusion import edm
 from csa_lightning.modules import ConsistencyStudent, EDMTeacher
 
 POINTS = torch.tensor([[-0.8, -0.8], [0.8, 0.8], [0.8, -0.8]])

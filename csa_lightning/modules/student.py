@@ -8,7 +8,7 @@ where f_target is an EMA of the student (no gradient). Boundary scalings make f(
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 from torch import Tensor
@@ -18,6 +18,9 @@ from csa_lightning.diffusion import edm
 from csa_lightning.modules.base import TransitionModule
 from csa_lightning.modules.forward_model import ForwardModel
 from csa_lightning.modules.teacher import EDMTeacher, build_denoiser
+
+if TYPE_CHECKING:
+    from csa_lightning.copilots.csa import CSACopilot
 
 
 class ConsistencyStudent(TransitionModule):
