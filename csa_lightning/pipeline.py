@@ -69,7 +69,7 @@ class Pipeline:
             if getattr(overrides, "run_dir", None):
                 cfg["run_dir"] = overrides.run_dir
         self.seed = int(cfg.get("seed", 0))
-        self.run_dir = str(cfg.get("run_dir", "runs/default")).format(seed=self.seed)
+        self.run_dir = PLACEHOLDER.sub(lambda m: str(self.seed) if m.group(1) == "seed" else m.group(0), str(cfg.get("run_dir", "runs/default")))
         self.cfg = cfg
         self.data = dict(cfg.get("data") or {})
         _check_keys(f"{path}: data", self.data, _signature_keys("collect"))
