@@ -33,12 +33,19 @@ stages:
       # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 300 steps
       # (DEFAULT_EPS["charger"]): ~10-15 min on 2 idle cores; the stage config validates every 10
       # epochs, i.e. twice in its 2000 steps (~20 epochs of 200K at batch 2048)
+  ddpm:                        # the predecessor's partial-diffusion baseline; artefact: {run_dir}/ddpm/checkpoints/last.ckpt
+    config: conf/stages/ddpm.yaml
+    reuse: true
+    args: [--trainer.max_steps=6000, --data.batch_size=2048]   # predecessor: 30k x 4096; CPU budget (as conf/lander_full.yaml)
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   # calibrated for our scripted expert (DEFAULT_EPS["charger"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.60, noised 0.10, slow 0.40) assume its own expert
   pilots: {noisy: 0.10, laggy: 0.67, noised: 0.05, slow: 0.78}
-  copilots: [none, csa, csa-joint]
-  alphas: [0.2, 0.4, 0.6]      # reduced grid for CPU; widen with --alphas 0.1,0.2,...,1.0
+  copilots: [none, csa, csa-joint, ddpm]
+  # reduced grid for CPU, low because these tasks are millimetre-precise (DEFAULT_ALPHAS in
+  # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
+  # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50
+  alphas: [0.1, 0.2, 0.3, 0.4]
   seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)
   episodes_per_seed: 10
   selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
@@ -50,3 +57,33 @@ calibrate:                     # python -m csa_lightning calibrate --config conf
   threshold: 30.0              # report the eps where success first drops below 30 % (paper: charger 17-32 %)
   env_kwargs: {max_episode_steps: 300}
   out_dir: "{run_dir}/calibration"
+train_expert:                  # python -m csa_lightning train-expert --config conf/charger.yaml   (issue 5; resumable)
+  algorithm: ppo               # paper sec. 4.2: PPO with curriculum learning for the charger
+  env: charger
+  out_dir: "{run_dir}/expert_ppo"
+  total_frames: 5000000
+  num_envs: 8                  # physx_cpu: a list of single envs stepped in one process
+  # PlugCharger-v1 has no dense reward in ManiSkill: ours (charger_dense_reward in csa_lightning/envs/maniskill.py)
+  env_kwargs: {reward_mode: normalized_dense, max_episode_steps: 300}
+  hidden_sizes: [256, 256]
+  lr: 3.0e-4                   # Schulman et al. 2017 / TorchRL PPO example
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_epsilon: 0.2
+  ppo_epochs: 10
+  frames_per_batch: 2400       # 300 steps of the 8 envs
+  minibatch_size: 400
+  curriculum:                  # paper sec. 4.2 (after IndustReal): success check 1.8 cm, shrunk to 5 mm
+    start: 0.018
+    end: 0.005
+    mode: success              # shrink by shrink_factor whenever training success >= threshold
+    success_threshold: 0.8
+    shrink_factor: 0.8         # 18 mm -> 5 mm in 6 shrinks
+  curriculum_window: 50        # training episodes in the success rate that drives it
+  eval_every: 200000
+  eval_episodes: 50
+  eval_num_envs: 10
+  checkpoint_every: 24000
+  log_every: 4800
+# To collect with the trained PPO expert instead of the scripted one:
+#   data: {expert: ppo, expert_kwargs: {path: runs/charger/expert_ppo/expert.pt}, ...}

@@ -33,12 +33,19 @@ stages:
       # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 200 steps
       # (DEFAULT_EPS["peg"]): ~10 min on 2 idle cores; the stage config validates every 10 epochs, i.e.
       # twice in its 2000 steps (~20 epochs of 200K at batch 2048)
+  ddpm:                        # the predecessor's partial-diffusion baseline; artefact: {run_dir}/ddpm/checkpoints/last.ckpt
+    config: conf/stages/ddpm.yaml
+    reuse: true
+    args: [--trainer.max_steps=6000, --data.batch_size=2048]   # predecessor: 30k x 4096; CPU budget (as conf/lander_full.yaml)
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   # calibrated for our scripted expert (DEFAULT_EPS["peg"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.80, noised 0.20, slow 0.65) assume its own expert
   pilots: {noisy: 0.10, laggy: 0.60, noised: 0.08, slow: 0.68}
-  copilots: [none, csa, csa-joint]
-  alphas: [0.2, 0.4, 0.6]      # reduced grid for CPU; widen with --alphas 0.1,0.2,...,1.0
+  copilots: [none, csa, csa-joint, ddpm]
+  # reduced grid for CPU, low because these tasks are millimetre-precise (DEFAULT_ALPHAS in
+  # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
+  # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50
+  alphas: [0.1, 0.2, 0.3, 0.4]
   seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)
   episodes_per_seed: 10
   selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
@@ -50,3 +57,26 @@ calibrate:                     # python -m csa_lightning calibrate --config conf
   threshold: 30.0              # report the eps where success first drops below 30 % (paper: peg 20-40 %)
   env_kwargs: {max_episode_steps: 200}
   out_dir: "{run_dir}/calibration"
+train_expert:                  # python -m csa_lightning train-expert --config conf/peg.yaml   (issue 5; resumable)
+  algorithm: sac               # paper sec. 4.2: SAC for peg insertion
+  env: peg
+  out_dir: "{run_dir}/expert_sac"
+  total_frames: 3000000        # ManiSkill's state SAC baselines train peg for millions of steps (GPU-parallel)
+  num_envs: 8                  # physx_cpu: a list of single envs stepped in one process
+  env_kwargs: {reward_mode: normalized_dense, max_episode_steps: 200}   # ManiSkill's own dense reward, paper time limit
+  hidden_sizes: [256, 256]     # ManiSkill / maniskill2-learn SAC: 2x256
+  batch_size: 256              # Haarnoja et al. 2018
+  lr: 3.0e-4
+  gamma: 0.99
+  tau: 0.005
+  utd_ratio: 0.5               # CPU budget: half an update per env step
+  frames_per_batch: 400        # 50 steps of the 8 envs between update rounds
+  init_random_frames: 4800     # a multiple of frames_per_batch
+  learning_starts: 4800
+  eval_every: 100000
+  eval_episodes: 50
+  eval_num_envs: 10
+  checkpoint_every: 20000
+  log_every: 2000
+# To collect with the trained SAC expert instead of the scripted one:
+#   data: {expert: sac, expert_kwargs: {path: runs/peg/expert_sac/expert.pt}, ...}

@@ -251,20 +251,47 @@ def run_subcommand(command: str, args: Sequence[str]) -> None:
 
         run_calibration(pipe, pipe.format(dict(pipe.cfg.get("calibrate") or {})))
     elif command == "train-expert":
-        p = _parser("train-expert", "Train a TorchRL expert from the config's train_expert section.")
+        p = _parser(
+            "train-expert",
+            "Train a TorchRL expert from the config's train_expert section. Any key of that section "
+            "(a keyword of train_sac / train_ppo) can be overridden as --key value, e.g. "
+            "--total_frames 20000 --max_wall_seconds 600.",
+        )
         ns, extra = p.parse_known_args(args)
         pipe = Pipeline(ns.config, ns)
-        if ns.print_config:
-            return _print(pipe)
         settings = pipe.format(dict(pipe.cfg.get("train_expert") or {}))
         if not settings:
             raise SystemExit(f"{ns.config} has no train_expert: section")
-        from csa_lightning.experts.train import train_expert
+        from csa_lightning.experts.train import check_settings, train_expert
 
+        settings.update(_parse_overrides(extra))
         settings.setdefault("seed", pipe.seed)
+        try:
+            check_settings(settings)
+        except ValueError as err:
+            raise SystemExit(f"{ns.config}: train_expert: {err}") from None
+        if ns.print_config:
+            return _print(pipe)
         train_expert(**settings)
     else:  # pragma: no cover
         raise SystemExit(f"unknown subcommand {command}")
+
+
+def _parse_overrides(extra: Sequence[str]) -> dict[str, Any]:
+    """``--key value`` / ``--key=value`` pairs; values are YAML (numbers, lists, null)."""
+    out: dict[str, Any] = {}
+    items = list(extra)
+    while items:
+        item = items.pop(0)
+        if not item.startswith("--"):
+            raise SystemExit(f"unexpected argument {item!r}: overrides are --key value")
+        key, eq, value = item[2:].partition("=")
+        if not eq:
+            if not items:
+                raise SystemExit(f"--{key} needs a value")
+            value = items.pop(0)
+        out[key] = yaml.safe_load(value)
+    return out
 
 
 def _print(pipe: Pipeline) -> None:

@@ -106,6 +106,11 @@ def test_unknown_config_keys_are_errors(tmp_path):
     bad.write_text("seed: 0\nstages: {}\ndata: {path: x, num_transition: 3}\n")
     proc = cli("collect", "--config", str(bad))
     assert proc.returncode != 0 and "num_transition" in proc.stderr
+    # train-expert: a mistyped override (or config key) names the trainer's valid keys
+    proc = cli("train-expert", "--config", "conf/peg.yaml", "--total_frame", "10", "--print_config")
+    assert proc.returncode != 0 and "total_frame" in proc.stderr and "total_frames" in proc.stderr
+    proc = cli("train-expert", "--config", "conf/charger.yaml", "--total_frames", "10", "--print_config")
+    assert proc.returncode == 0 and "curriculum" in proc.stdout
 
 
 def test_help_lists_subcommands_and_print_config_works():

@@ -5,6 +5,7 @@ Skipped when mani-skill is not installed. Runs headless (physx_cpu, state obs) i
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -158,3 +159,84 @@ def test_expert_recovers_from_random_actions():
         assert int(info["success"].sum()) >= 2, info
     finally:
         e.close()
+
+
+def test_charger_tolerance_and_dense_reward():
+    """A looser tolerance succeeds earlier on the same expert path; the dense reward grows along it."""
+    from tensordict import TensorDict
+
+    expert = make_maniskill_scripted_expert("charger")
+    steps = {}
+    for tol in (None, 0.018):
+        env = ManiSkillBatchedEnv("charger", 1, reward_mode="normalized_dense", success_tolerance=tol)
+        obs, rewards = env.reset([0]), []
+        for t in range(120):
+            td = TensorDict({k: torch.as_tensor(v) for k, v in obs.items()}, batch_size=[1])
+            obs, r, done, info = env.step(expert(td)["action"].numpy())
+            rewards.append(float(r[0]))
+            if done[0]:
+                break
+        env.close()
+        assert info["success"][0], f"scripted expert failed at tolerance {tol}"
+        assert rewards[-1] == 1.0 and 0.0 <= min(rewards) and max(rewards[:-1]) < 1.0
+        assert np.mean(rewards[len(rewards) // 2 : -1]) > np.mean(rewards[:5])  # progress is rewarded
+        steps[tol] = t
+    assert steps[0.018] < steps[None]
+    with pytest.raises(ValueError, match="only defined for the charger"):
+        ManiSkillBatchedEnv("peg", 1, success_tolerance=0.01)
+    with pytest.raises(ValueError, match="reward_mode"):
+        ManiSkillBatchedEnv("charger", 1, reward_mode="shaped")
+
+
+def test_ppo_with_curriculum_on_charger(tmp_path):
+    """A few hundred PPO steps on the charger: the curriculum reaches the env, the expert reloads and acts."""
+    from csa_lightning.experts.learned import load_learned_expert
+    from csa_lightning.experts.ppo import train_ppo
+    from csa_lightning.experts.sac import find_batched_env, make_torchrl_env
+
+    built = []
+
+    def env_fn():
+        built.append(make_torchrl_env("charger", num_envs=2, env_kwargs={"max_episode_steps": 50}))
+        return built[-1]
+
+    curriculum = {"start": 0.018, "end": 0.005, "mode": "linear", "duration_steps": 128}
+    summary = train_ppo(env="charger", env_fn=env_fn, out_dir=str(tmp_path / "ppo"), total_frames=256,
+                        hidden_sizes=(32, 32), frames_per_batch=128, minibatch_size=64, ppo_epochs=1,
+                        eval_every=0, eval_episodes=2, eval_num_envs=2, log_every=128, curriculum=curriculum)
+    assert summary["env_steps"] == 256 and summary["tolerance"] == 0.005
+    assert find_batched_env(built[0]).success_tolerance == 0.005  # the default setter found the env
+    assert os.path.isfile(tmp_path / "ppo" / "last.pt")
+    expert = load_learned_expert(summary["expert_path"], "charger")
+    env = ManiSkillBatchedEnv("charger", 2)
+    obs = env.reset([0, 1])
+    from tensordict import TensorDict
+
+    action = expert(TensorDict({k: torch.as_tensor(v) for k, v in obs.items()}, batch_size=[2]))["action"]
+    env.close()
+    assert action.shape == (2, 7) and bool(torch.isfinite(action).all()) and float(action.abs().max()) <= 1.0
+    with pytest.raises(ValueError, match="set_success_tolerance"):
+        train_ppo(env="lander", out_dir=str(tmp_path / "bad"), total_frames=128, curriculum=curriculum)
+
+
+def test_sac_on_peg_runs_and_resumes(tmp_path):
+    """The SAC path on a ManiSkill task: batched CPU envs, dense reward, checkpoint, resume, export."""
+    from csa_lightning.experts.learned import load_learned_expert
+    from csa_lightning.experts.sac import train_sac
+
+    kwargs = dict(env="peg", out_dir=str(tmp_path / "sac"), num_envs=2, env_kwargs={"max_episode_steps": 50},
+                  hidden_sizes=(32, 32), batch_size=32, init_random_frames=100, learning_starts=100,
+                  frames_per_batch=100, eval_every=0, eval_episodes=2, eval_num_envs=2, checkpoint_every=100,
+                  log_every=100)
+    first = train_sac(total_frames=200, **kwargs)
+    assert first["env_steps"] == 200 and first["updates"] > 0
+    resumed = train_sac(total_frames=300, **kwargs)
+    assert resumed["resumed_from"] == 200 and resumed["env_steps"] == 300 and resumed["updates"] > first["updates"]
+    expert = load_learned_expert(resumed["expert_path"], "peg")
+    from tensordict import TensorDict
+
+    obs = {"observation": torch.zeros(3, 43), "goal": torch.zeros(3, 0)}
+    action = expert(TensorDict(obs, batch_size=[3]))["action"]
+    assert action.shape == (3, 7) and bool(torch.isfinite(action).all())
+    with pytest.raises(ValueError, match="observation"):
+        load_learned_expert(resumed["expert_path"], "charger")

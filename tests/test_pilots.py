@@ -62,3 +62,24 @@ def test_same_seed_same_actions_and_bad_eps():
         make_pilot("noisy", EXPERT, 1.5, (-1, -1), (1, 1))
     with pytest.raises(ValueError, match="unknown pilot"):
         make_pilot("sleepy", EXPERT, 0.1, (-1, -1), (1, 1))
+
+
+def test_rollout_callback_alpha_defaults_follow_the_task():
+    """The training-time alpha sweep defaults to the task's grid (low for millimetre tasks); bad grids fail early."""
+    from types import SimpleNamespace
+
+    from csa_lightning.callbacks import RolloutCallback
+    from csa_lightning.pilots import DEFAULT_ALPHAS, DEFAULT_EPS
+
+    def setup(cb, env, expert):
+        trainer = SimpleNamespace(datamodule=SimpleNamespace(metadata={"env": env, "expert": expert}))
+        cb.setup(trainer, None, "fit")
+        return cb
+
+    peg = setup(RolloutCallback(), "peg", "scripted")
+    assert peg.alphas == list(DEFAULT_ALPHAS["peg"]) and max(peg.alphas) < max(DEFAULT_ALPHAS["lander"])
+    assert peg.pilots == DEFAULT_EPS["peg"]
+    assert setup(RolloutCallback(), "lander", "heuristic").alphas == list(DEFAULT_ALPHAS["lander"])
+    assert setup(RolloutCallback(alphas=[0.5]), "peg", "scripted").alphas == [0.5]
+    with pytest.raises(ValueError, match="alphas"):
+        setup(RolloutCallback(alphas=[0.0, 1.5]), "lander", "heuristic")

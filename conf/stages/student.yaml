@@ -30,8 +30,8 @@ trainer:
     init_args: {save_dir: runs/lander, name: student, version: "", default_hp_metric: false}
   callbacks:
     - class_path: csa_lightning.callbacks.RolloutCallback
-      init_args:               # env and expert: those of the dataset; pilots: DEFAULT_EPS[env] (paper's on the lander)
-        alphas: [0.2, 0.3, 0.4]
+      init_args:               # env and expert: those of the dataset; pilots: DEFAULT_EPS[env] (paper's on the lander);
+                               # alphas: DEFAULT_ALPHAS[env] (lander 0.2/0.3/0.4, ManiSkill 0.1/0.2/0.3)
         episodes: 20
         seed: 0
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint

@@ -18,7 +18,7 @@ from lightning.pytorch.callbacks import Callback
 from csa_lightning.envs import make_batched_env
 from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
 from csa_lightning.experts import make_expert
-from csa_lightning.pilots import DEFAULT_EPS, make_pilot
+from csa_lightning.pilots import DEFAULT_ALPHAS, DEFAULT_EPS, make_pilot
 
 SCORE = "charts/rollout_success"
 
@@ -29,7 +29,7 @@ class RolloutCallback(Callback):
         env: str | None = None,  # default: the dataset's env (TransitionDataModule metadata)
         expert: str | None = None,  # default: the expert that collected the dataset
         pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: DEFAULT_EPS[env]
-        alphas: Sequence[float] = (0.2, 0.3, 0.4),
+        alphas: Sequence[float] | None = None,  # default: DEFAULT_ALPHAS[env], else (0.2, 0.3, 0.4)
         episodes: int = 20,
         joint: Sequence[bool] = (False, True),
         seed: int = 0,
@@ -39,7 +39,7 @@ class RolloutCallback(Callback):
         super().__init__()
         self.env_name, self.expert_name = env, expert
         self.pilots = dict(pilots) if pilots is not None else None
-        self.alphas = [float(a) for a in alphas]
+        self.alphas = [float(a) for a in alphas] if alphas is not None else None
         self.episodes = episodes
         self.joint = list(joint)
         self.seed = seed
@@ -64,6 +64,10 @@ class RolloutCallback(Callback):
             if self.env_name not in DEFAULT_EPS:
                 raise ValueError(f"no default pilot eps for env {self.env_name!r}: set RolloutCallback.pilots")
             self.pilots = dict(DEFAULT_EPS[self.env_name])
+        if self.alphas is None:
+            self.alphas = [float(a) for a in DEFAULT_ALPHAS.get(self.env_name, (0.2, 0.3, 0.4))]
+        if not self.alphas or not all(0.0 < a <= 1.0 for a in self.alphas):
+            raise ValueError(f"RolloutCallback.alphas must be a non-empty list in (0, 1], got {self.alphas}")
 
     def _setup(self) -> None:
         if self._env is None:

@@ -53,7 +53,7 @@ from gymnasium import spaces
 from gymnasium.envs.box2d.lunar_lander import SCALE, VIEWPORT_H, VIEWPORT_W, LunarLander
 from gymnasium.utils import EzPickle
 
-from csa_lightning.envs.base import EnvSpec
+from csa_lightning.envs.base import EnvSpec, reset_targets
 
 ENV_ID = "csa/GoalLunarLander-v0"
 CHUNKS = 11
@@ -244,23 +244,7 @@ class LanderBatchedEnv:
         return self._done.copy()
 
     def reset(self, seeds: Sequence[int], indices: Sequence[int] | None = None) -> dict[str, np.ndarray]:
-        seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
-        if indices is None:
-            if len(seeds) != self.num_envs:
-                raise ValueError(
-                    f"reset() without indices needs one seed per env: got {len(seeds)} seeds "
-                    f"for num_envs={self.num_envs}"
-                )
-            idx = list(range(self.num_envs))
-        else:
-            idx = [int(i) for i in np.asarray(indices).reshape(-1)]
-            if len(idx) != len(seeds):
-                raise ValueError(f"got {len(seeds)} seeds for {len(idx)} indices")
-            bad = [i for i in idx if not 0 <= i < self.num_envs]
-            if bad:
-                raise ValueError(f"indices {bad} out of range for num_envs={self.num_envs}")
-            if len(set(idx)) != len(idx):
-                raise ValueError(f"duplicate indices in {idx}")
+        seeds, idx = reset_targets(seeds, indices, self.num_envs)
         for i, seed in zip(idx, seeds):
             obs, _ = self.envs[i].reset(seed=seed)
             self._state[i] = obs["observation"]

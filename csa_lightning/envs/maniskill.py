@@ -40,8 +40,20 @@ Time limits: the paper's 200 (peg) / 300 (charger) steps are the defaults (ManiS
 100 / 200); the scripted expert needs ~50 steps, so the longer limit only gives corrected /
 corrupted pilots room to recover. Pass ``max_episode_steps`` to change it.
 
-Rewards: ``reward_mode="sparse"`` (1.0 on the step the episode succeeds, else 0). The charger's
-ManiSkill default ("none") gives 0 always; the peg's dense reward halves the step rate.
+Rewards: ``reward_mode="sparse"`` (default: 1.0 on the step the episode succeeds, else 0; all that
+collection and evaluation need). For RL experts pass ``reward_mode="normalized_dense"`` (or
+``"dense"``): the step reward is then ManiSkill's own shaped reward, passed through unchanged
+(the peg's dense reward costs about half the step rate). PlugCharger-v1 ships no dense reward
+(ManiSkill supports only "none" / "sparse" there), so for the charger `charger_dense_reward` below
+provides one in the style of ManiSkill's staged rewards: reach the plug, grasp it, bring it to the
+goal position (a coarse and a millimetre-scale term) and orientation while grasped, and the maximum
+on success; "normalized_dense" divides it by that maximum (5), as ManiSkill does.
+
+Success tolerance (charger only, for the PPO curriculum of the paper: 18 mm -> 5 mm):
+``success_tolerance`` / `set_success_tolerance()` replaces the 5 mm position threshold of
+PlugCharger's success test (the 0.2 rad angle threshold is kept) with the given distance in
+metres; None restores ManiSkill's own test. The peg's success is geometric (head past the hole's
+mid-depth) and has no tolerance to relax.
 
 Backends:
 
@@ -70,12 +82,14 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from csa_lightning.envs.base import EnvSpec
+from csa_lightning.envs.base import EnvSpec, reset_targets
 from csa_lightning.envs.headless import ensure_render_fallback
 
 TASKS: dict[str, str] = {"peg": "PegInsertionSide-v1", "charger": "PlugCharger-v1"}
 STATE_DIMS: dict[str, int] = {"peg": 43, "charger": 46}
 DEFAULT_MAX_EPISODE_STEPS: dict[str, int] = {"peg": 200, "charger": 300}
+CHARGER_SUCCESS_ANGLE = 0.2  # rad; PlugCharger-v1.evaluate(): dist <= 5e-3 and angle <= 0.2
+REWARD_MODES = ("sparse", "dense", "normalized_dense")
 ACTION_DIM = 7
 PRIVILEGED_DIM = 40
 OUTCOME_KEYS = ("success", "crash", "timeout")
@@ -152,6 +166,23 @@ def privileged_state(uenv: Any, task: str) -> torch.Tensor:
     return torch.cat([p.float().reshape(n, -1) for p in parts], dim=1)
 
 
+CHARGER_DENSE_MAX = 5.0
+
+
+def charger_dense_reward(privileged: torch.Tensor, success: torch.Tensor) -> torch.Tensor:
+    """float32[n] staged charger reward in [0, 5] from the privileged state (see the docstring)."""
+    tcp_p, obj, goal = privileged[:, 0:3], privileged[:, PRIV_OBJ], privileged[:, 15:22]
+    grasped = privileged[:, 33]
+    reach = 1.0 - torch.tanh(10.0 * torch.linalg.norm(tcp_p - obj[:, :3], dim=1))
+    dist = torch.linalg.norm(goal[:, :3] - obj[:, :3], dim=1)
+    # angle between unit quaternions (w, x, y, z): 2 acos |<q1, q2>|
+    dot = (goal[:, 3:7] * obj[:, 3:7]).sum(dim=1).abs().clamp(max=1.0)
+    angle = 2.0 * torch.acos(dot)
+    place = (1.0 - torch.tanh(10.0 * dist)) + (1.0 - torch.tanh(100.0 * dist)) + (1.0 - torch.tanh(2.0 * angle))
+    reward = reach + grasped + grasped * place * (2.0 / 3.0)  # <= 4 before success
+    return torch.where(success.reshape(-1), torch.full_like(reward, CHARGER_DENSE_MAX), reward).float()
+
+
 def crashed(privileged: torch.Tensor) -> torch.Tensor:
     """bool[n]: object below the table top by more than 5 cm, or outside the robot's workspace."""
     obj = privileged[:, PRIV_OBJ]
@@ -183,11 +214,17 @@ class ManiSkillBatchedEnv:
         device: str | None = None,
         reward_mode: str = "sparse",
         render_backend: str | None = None,
+        success_tolerance: float | None = None,
         **make_kwargs: Any,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
+        self.reward_mode = reward_mode
         self.task = task_name(task)
+        self.success_tolerance: float | None = None
+        self.set_success_tolerance(success_tolerance)
         self.env_id = TASKS[self.task]
         self.num_envs = int(num_envs)
         self.spec = maniskill_spec(self.task, max_episode_steps)
@@ -203,7 +240,8 @@ class ManiSkillBatchedEnv:
         kwargs = dict(
             obs_mode="state",
             control_mode=control_mode,
-            reward_mode=reward_mode,
+            # the charger's dense reward is ours (charger_dense_reward); ManiSkill computes its sparse one
+            reward_mode="sparse" if self.task == "charger" else reward_mode,
             render_backend=render_backend,
             sim_backend=sim_backend,
             # we enforce the time limit ourselves (ManiSkill's TimeLimit would truncate silently)
@@ -253,25 +291,37 @@ class ManiSkillBatchedEnv:
         """The unwrapped ManiSkill env(s): one per env on CPU, a single batched one on GPU."""
         return list(self._uenvs)
 
+    def set_success_tolerance(self, tolerance: float | None) -> None:
+        """Charger only: success when the plug is within `tolerance` metres (None: ManiSkill's 5 mm)."""
+        if tolerance is not None:
+            if self.task != "charger":
+                raise ValueError(
+                    f"success_tolerance is only defined for the charger task (got task {self.task!r}); "
+                    "the peg's success is geometric"
+                )
+            tolerance = float(tolerance)
+            if not tolerance > 0:
+                raise ValueError(f"success_tolerance must be > 0 metres, got {tolerance}")
+        self.success_tolerance = tolerance
+
+    def _success(self, info: dict[str, Any]) -> np.ndarray:
+        if self.success_tolerance is None:
+            return _to_numpy(info["success"]).reshape(-1).astype(bool)
+        dist = _to_numpy(info["obj_to_goal_dist"]).reshape(-1)
+        angle = _to_numpy(info["obj_to_goal_angle"]).reshape(-1)
+        return (dist <= self.success_tolerance) & (angle <= CHARGER_SUCCESS_ANGLE)
+
+    def _dense_reward(self, env_reward: Any, priv: torch.Tensor, success: np.ndarray) -> np.ndarray:
+        if self.task != "charger":
+            return _to_numpy(env_reward).reshape(-1).astype(np.float32)  # ManiSkill's own
+        r = charger_dense_reward(priv.cpu(), torch.as_tensor(np.asarray(success, dtype=bool)))
+        if self.reward_mode == "normalized_dense":
+            r = r / CHARGER_DENSE_MAX
+        return r.numpy().astype(np.float32)
+
     # ------------------------------------------------------------------ API
     def reset(self, seeds: Sequence[int], indices: Sequence[int] | None = None) -> dict[str, np.ndarray]:
-        seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
-        if indices is None:
-            if len(seeds) != self.num_envs:
-                raise ValueError(
-                    f"reset() without indices needs one seed per env: got {len(seeds)} seeds "
-                    f"for num_envs={self.num_envs}"
-                )
-            idx = list(range(self.num_envs))
-        else:
-            idx = [int(i) for i in np.asarray(indices).reshape(-1)]
-            if len(idx) != len(seeds):
-                raise ValueError(f"got {len(seeds)} seeds for {len(idx)} indices")
-            bad = [i for i in idx if not 0 <= i < self.num_envs]
-            if bad:
-                raise ValueError(f"indices {bad} out of range for num_envs={self.num_envs}")
-            if len(set(idx)) != len(idx):
-                raise ValueError(f"duplicate indices in {idx}")
+        seeds, idx = reset_targets(seeds, indices, self.num_envs)
         if not idx:
             return self._obs()
         for i, s in zip(idx, seeds):
@@ -318,9 +368,11 @@ class ManiSkillBatchedEnv:
             uenv = self._uenvs[0]
             act = torch.as_tensor(actions, device=self.device)
             act[torch.as_tensor(self._done, device=self.device)] = 0.0
-            obs, _, _, _, info = uenv.step(act)
+            obs, env_reward, _, _, info = uenv.step(act)
             priv_t = privileged_state(uenv, self.task)
-            success = _to_numpy(info["success"]).reshape(-1).astype(bool)
+            success = self._success(info)
+            if self.reward_mode != "sparse":
+                reward[active] = self._dense_reward(env_reward, priv_t, success)[active]
             crash = _to_numpy(crashed(priv_t)).reshape(-1)
             obs = _to_numpy(obs)
             priv = _to_numpy(priv_t)
@@ -332,11 +384,13 @@ class ManiSkillBatchedEnv:
             crash = np.zeros(active.size, dtype=bool)
             for j, i in enumerate(active):
                 uenv = self._uenvs[i]
-                obs, _, _, _, info = uenv.step(actions[i : i + 1])
+                obs, env_reward, _, _, info = uenv.step(actions[i : i + 1])
                 priv_t = privileged_state(uenv, self.task)
                 self._state[i] = _to_numpy(obs).reshape(-1)
                 self._priv[i] = _to_numpy(priv_t).reshape(-1)
-                succ[j] = bool(info["success"].reshape(-1)[0])
+                succ[j] = bool(self._success(info)[0])
+                if self.reward_mode != "sparse":
+                    reward[i] = float(self._dense_reward(env_reward, priv_t, succ[j : j + 1])[0])
                 crash[j] = bool(crashed(priv_t)[0])
             self._apply_outcome(active, succ, crash, reward)
         return self._obs(), reward, self._done.copy(), self._info()
@@ -348,7 +402,8 @@ class ManiSkillBatchedEnv:
         self._outcome["success"][active] = success
         self._outcome["crash"][active] = crash
         self._outcome["timeout"][active] = timeout
-        reward[active] = success.astype(np.float32)
+        if self.reward_mode == "sparse":
+            reward[active] = success.astype(np.float32)
         self._done[active] = success | crash | timeout
 
     def close(self) -> None:

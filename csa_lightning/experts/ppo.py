@@ -143,6 +143,8 @@ def train_ppo(
     total_frames: int = 5_000_000,
     seed: int = 0,
     env_fn: Callable[[], Any] | None = None,
+    num_envs: int = 1,
+    env_kwargs: dict[str, Any] | None = None,
     # --- network (Schulman et al. 2017 MuJoCo: 2x64 tanh; larger widths are common for robots)
     hidden_sizes: Sequence[int] = (256, 256),
     activation: str = "tanh",
@@ -164,12 +166,13 @@ def train_ppo(
     normalize_advantage: bool = True,
     anneal_lr: bool = False,
     # --- curriculum on a success tolerance (None: no curriculum)
-    curriculum: CurriculumSchedule | None = None,
+    curriculum: CurriculumSchedule | dict[str, Any] | None = None,
     curriculum_setter: Callable[[Any, float], None] | None = None,
     curriculum_window: int = 100,
     # --- bookkeeping
     eval_every: int = 100_000,
     eval_episodes: int = 300,
+    eval_num_envs: int = 300,  # envs per evaluation batch (ManiSkill on CPU: keep it small, e.g. 10)
     checkpoint_every: int = 50_000,
     log_every: int = 10_000,
     resume: bool = True,
@@ -184,7 +187,10 @@ def train_ppo(
         out_dir: run folder.
         total_frames: env steps to train for (counted across resumes).
         seed: torch / env seed.
-        env_fn: zero-argument factory of the TorchRL training env (see the module docstring).
+        env_fn: zero-argument factory of the TorchRL training env (see the module docstring);
+            default `make_torchrl_env(env, num_envs=num_envs, env_kwargs=env_kwargs)`.
+        num_envs: envs stepped together when `env_fn` is not given (lander: 1).
+        env_kwargs: keyword arguments of the task's BatchedEnv when `env_fn` is not given.
         hidden_sizes: hidden widths of the actor and critic MLPs.
         activation: MLP activation.
         scale_mapping: `NormalParamExtractor` scale mapping of the actor.
@@ -202,11 +208,15 @@ def train_ppo(
         max_grad_norm: gradient-norm clip.
         normalize_advantage: normalise advantages per minibatch.
         anneal_lr: linearly anneal the learning rate to 0 over `total_frames`.
-        curriculum: success-tolerance schedule (`CurriculumSchedule`), or None.
-        curriculum_setter: ``f(train_env, tolerance)`` applying a new tolerance to the env.
+        curriculum: success-tolerance schedule (`CurriculumSchedule`, or its fields as a dict
+            from a config), or None.
+        curriculum_setter: ``f(train_env, tolerance)`` applying a new tolerance to the env;
+            default: the `set_success_tolerance` of the BatchedEnv under a `make_torchrl_env` env
+            (the charger has one); a curriculum without either is an error.
         curriculum_window: training episodes in the success rate fed to the curriculum.
         eval_every: env steps between evaluations (also one at the end); 0 disables them.
         eval_episodes: seeded episodes per evaluation (deterministic actor).
+        eval_num_envs: envs per evaluation batch.
         checkpoint_every: env steps between ``last.pt`` checkpoints.
         log_every: env steps between TensorBoard writes.
         resume: continue from ``out_dir/last.pt`` when it exists.
@@ -222,7 +232,7 @@ def train_ppo(
     from torchrl.objectives.value import GAE
 
     from csa_lightning.envs import available_envs
-    from csa_lightning.experts.sac import _evaluate, make_torchrl_env
+    from csa_lightning.experts.sac import _evaluate, find_batched_env, make_torchrl_env
 
     t_start = time.perf_counter()
     torch.set_num_threads(int(num_threads))
@@ -240,8 +250,21 @@ def train_ppo(
     start_steps = 0 if ckpt is None else int(ckpt["env_steps"])
     torch.manual_seed(seed + start_steps)
 
-    train_env = env_fn() if env_fn is not None else make_torchrl_env(env)
+    if isinstance(curriculum, dict):
+        curriculum = CurriculumSchedule(**curriculum)
+    train_env = env_fn() if env_fn is not None else make_torchrl_env(env, num_envs=num_envs, env_kwargs=env_kwargs)
     train_env.set_seed(seed + start_steps)
+    if curriculum is not None and curriculum_setter is None:
+        batched = find_batched_env(train_env)
+        if batched is None or not hasattr(batched, "set_success_tolerance"):
+            raise ValueError(
+                f"a curriculum needs a success tolerance to shrink, and the {env!r} training env has no "
+                "set_success_tolerance(): pass curriculum_setter=f(train_env, tolerance), or drop the curriculum"
+            )
+
+        def curriculum_setter(_env: Any, tolerance: float) -> None:
+            batched.set_success_tolerance(tolerance)
+
     action_spec = train_env.action_spec_unbatched
     low, high = action_spec.space.low.clone(), action_spec.space.high.clone()
     obs_dim = int(train_env.observation_spec["observation"].shape[-1])
@@ -313,7 +336,8 @@ def train_ppo(
         res = None
         if can_evaluate and eval_episodes > 0:
             t0 = time.perf_counter()
-            res = _evaluate(expert_module(actor, obs_spec), env, eval_episodes, seed)
+            res = _evaluate(expert_module(actor, obs_spec), env, eval_episodes, seed, batch=eval_num_envs,
+                            env_kwargs=None if env_fn is not None else env_kwargs)
             res.update(env_steps=env_steps, updates=updates, eval_seconds=time.perf_counter() - t0)
             history.append(res)
             meta["eval"] = dict(res)

@@ -133,35 +133,57 @@ def make_torchrl_env(
     reward_shaping: str = "pad",
     off_pad_reward: float = 0.0,
     max_episode_steps: int | None = None,
+    num_envs: int = 1,
+    env_kwargs: dict[str, Any] | None = None,
 ):
     """TorchRL env for task `env` with StepCounter, RewardSum and the pilot-observation concat.
 
     Keys: ``observation``, ``goal``, ``pilot_observation`` (= cat(goal, observation)), ``action``, and after a step
     ``("next", "reward" / "episode_reward" / "step_count" / "success" / "crash" / ...)``.
-    Only ``"lander"`` is built here; other tasks need a TorchRL env of their own.
+    ``"lander"`` is one gymnasium env (`GymWrapper`, shaped by `reward_shaping`; `num_envs` must be 1).
+    Every other registered task is its `BatchedEnv` of `num_envs` envs behind `TorchRLBatchedEnv`,
+    built with ``reward_mode="normalized_dense"`` unless `env_kwargs` says otherwise (RL needs a
+    dense reward; see `csa_lightning.envs.maniskill`).
     """
     from torchrl.data import Categorical, Composite
     from torchrl.envs import CatTensors, Compose, GymWrapper, RewardSum, StepCounter, TransformedEnv
     from torchrl.envs.libs.gym import default_info_dict_reader
 
+    from csa_lightning.envs import available_envs, make_batched_env
+    from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
+
+    def transforms() -> Compose:
+        return Compose(
+            StepCounter(),  # the env itself truncates at max_episode_steps (info["timeout"])
+            RewardSum(),
+            CatTensors(in_keys=list(PILOT_OBS_IN_KEYS), out_key=PILOT_OBS_KEY, del_keys=False, sort=False),
+        )
+
     if env != "lander":
-        raise ValueError(f"make_torchrl_env only builds 'lander' (got {env!r}); pass a TorchRL env factory instead")
+        if env not in available_envs():
+            raise ValueError(f"unknown env {env!r}; registered: {sorted(available_envs())}")
+        kwargs = {"reward_mode": "normalized_dense", **dict(env_kwargs or {})}
+        if max_episode_steps is not None:
+            kwargs["max_episode_steps"] = int(max_episode_steps)
+        base = TorchRLBatchedEnv(make_batched_env(env, int(num_envs), **kwargs), seed=0 if seed is None else int(seed))
+        return TransformedEnv(base, transforms())
+    if int(num_envs) != 1 or env_kwargs:
+        raise ValueError("the lander's RL env is a single gymnasium env: use num_envs=1 and no env_kwargs")
     base = GymWrapper(
         make_lander_gym_env(reward_shaping, off_pad_reward, 1000 if max_episode_steps is None else max_episode_steps)
     )
     info_spec = Composite({k: Categorical(2, shape=(1,), dtype=torch.bool) for k in OUTCOME_INFO_KEYS}, shape=())
     base.set_info_dict_reader(default_info_dict_reader(list(OUTCOME_INFO_KEYS), spec=info_spec))
-    tenv = TransformedEnv(
-        base,
-        Compose(
-            StepCounter(),  # the env itself truncates at max_episode_steps (info["timeout"])
-            RewardSum(),
-            CatTensors(in_keys=list(PILOT_OBS_IN_KEYS), out_key=PILOT_OBS_KEY, del_keys=False, sort=False),
-        ),
-    )
+    tenv = TransformedEnv(base, transforms())
     if seed is not None:
         tenv.set_seed(int(seed))
     return tenv
+
+
+def find_batched_env(train_env: Any) -> Any:
+    """The csa_lightning `BatchedEnv` under a TorchRL env built by `make_torchrl_env` (None for the lander)."""
+    base = getattr(train_env, "base_env", train_env)
+    return getattr(base, "env", None)
 
 
 # ============================================================================ agent
@@ -186,8 +208,13 @@ def _evaluate(
     episodes: int,
     seed: int,
     batch: int = 300,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, float]:
-    """Deterministic expert over `episodes` seeded episodes (the project's evaluation seeds)."""
+    """Deterministic expert over `episodes` seeded episodes (the project's evaluation seeds).
+
+    `env_kwargs` are the training env's, less what only shapes training (reward mode, the
+    curriculum's success tolerance): an expert is judged on the task's own success test.
+    """
     from csa_lightning.envs import env_spec, make_batched_env
     from csa_lightning.evaluation import evaluation_seeds, rollout
     from csa_lightning.pilots import make_pilot
@@ -198,7 +225,8 @@ def _evaluate(
     pilot = make_pilot("expert", expert, 0.0, spec.action_low, spec.action_high)
     for start in range(0, episodes, batch):
         chunk = seeds[start : start + batch]
-        benv = make_batched_env(env_name, len(chunk))
+        eval_kwargs = {k: v for k, v in (env_kwargs or {}).items() if k not in ("reward_mode", "success_tolerance")}
+        benv = make_batched_env(env_name, len(chunk), **eval_kwargs)
         try:
             res = rollout(benv, pilot, None, 0.0, chunk, pilot_seed=seed)
         finally:
@@ -245,12 +273,16 @@ def train_sac(
     init_random_frames: int = 10_000,
     learning_starts: int = 10_000,  # replay size before updates start (also after a resume)
     frames_per_batch: int = 1000,
-    # --- reward (see PadShapingReward)
+    # --- env: the lander is one gymnasium env; other tasks run `num_envs` BatchedEnv envs
+    num_envs: int = 1,
+    env_kwargs: dict[str, Any] | None = None,
+    # --- reward (see PadShapingReward; lander only)
     reward_shaping: str = "pad",
     off_pad_reward: float = 0.0,
     # --- bookkeeping
     eval_every: int = 50_000,
     eval_episodes: int = 300,
+    eval_num_envs: int = 300,  # envs per evaluation batch (ManiSkill on CPU: keep it small, e.g. 10)
     checkpoint_every: int = 25_000,
     log_every: int = 5_000,
     resume: bool = True,
@@ -260,7 +292,7 @@ def train_sac(
     """Train a SAC expert; returns a summary dict (see the module docstring for the files).
 
     Args:
-        env: task name (only "lander" has a TorchRL env here).
+        env: task name ("lander", or any registered BatchedEnv task such as "peg", see `make_torchrl_env`).
         out_dir: run folder: ``last.pt``, ``expert.pt`` (best), ``expert_last.pt``, ``tb/``,
             ``eval_history.jsonl``, ``summary.json``.
         total_frames: env steps to train for (counted across resumes).
@@ -281,10 +313,14 @@ def train_sac(
         init_random_frames: uniformly random actions for the first frames of a fresh run.
         learning_starts: no updates until the replay buffer holds this many transitions.
         frames_per_batch: env steps per collector batch (updates run between batches).
+        num_envs: envs stepped together (lander: 1).
+        env_kwargs: keyword arguments of the task's BatchedEnv (e.g. ``max_episode_steps``,
+            ``reward_mode``; default reward ``normalized_dense`` for non-lander tasks).
         reward_shaping: "pad" (re-targeted, see `PadShapingReward`) or "stock".
         off_pad_reward: terminal reward for coming to rest off the pad ("pad" shaping).
         eval_every: env steps between evaluations (also one at the end); 0 disables periodic ones.
         eval_episodes: seeded episodes per evaluation (deterministic actor).
+        eval_num_envs: envs per evaluation batch.
         checkpoint_every: env steps between ``last.pt`` checkpoints (also one at the end).
         log_every: env steps between TensorBoard scalar writes.
         resume: continue from ``out_dir/last.pt`` when it exists.
@@ -315,7 +351,8 @@ def train_sac(
     np.random.seed(seed)
 
     train_env = make_torchrl_env(env, seed=seed + (0 if ckpt is None else int(ckpt["env_steps"])),
-                                 reward_shaping=reward_shaping, off_pad_reward=off_pad_reward)
+                                 reward_shaping=reward_shaping, off_pad_reward=off_pad_reward,
+                                 num_envs=num_envs, env_kwargs=env_kwargs)
     action_spec = train_env.action_spec_unbatched
     low, high = action_spec.space.low.clone(), action_spec.space.high.clone()
     obs_dim = int(train_env.observation_spec["observation"].shape[-1])
@@ -389,7 +426,7 @@ def train_sac(
         nonlocal best
         t0 = time.perf_counter()
         expert = expert_module(actor, obs_spec)
-        res = _evaluate(expert, env, eval_episodes, seed)
+        res = _evaluate(expert, env, eval_episodes, seed, batch=eval_num_envs, env_kwargs=env_kwargs)
         res.update(env_steps=env_steps, updates=updates, eval_seconds=time.perf_counter() - t0,
                    wall_seconds=time.perf_counter() - t_start)
         history.append(res)
@@ -541,7 +578,8 @@ def train_sac(
 _TRAIN_SAC_CONFIG_KEYS = frozenset(
     "env out_dir total_frames seed hidden_sizes activation scale_mapping scale_lb lr gamma tau batch_size "
     "buffer_size loss_function alpha_init target_entropy utd_ratio init_random_frames learning_starts "
-    "frames_per_batch reward_shaping off_pad_reward eval_every eval_episodes checkpoint_every log_every".split()
+    "frames_per_batch num_envs env_kwargs reward_shaping off_pad_reward eval_every eval_episodes eval_num_envs "
+    "checkpoint_every log_every".split()
 )
 
 __all__ = ["PadShapingReward", "build_qvalue", "make_lander_gym_env", "make_torchrl_env", "train_sac"]

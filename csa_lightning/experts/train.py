@@ -22,6 +22,29 @@ from typing import Any
 ALGORITHMS = ("sac", "ppo")
 
 
+def _trainer(algorithm: str):
+    if algorithm == "sac":
+        from csa_lightning.experts.sac import train_sac
+
+        return train_sac
+    if algorithm == "ppo":
+        from csa_lightning.experts.ppo import train_ppo
+
+        return train_ppo
+    raise ValueError(f"unknown algorithm {algorithm!r}; known: {list(ALGORITHMS)}")
+
+
+def check_settings(settings: dict[str, Any]) -> None:
+    """Raise ValueError naming any key that the chosen trainer does not take."""
+    import inspect
+
+    algorithm = settings.get("algorithm", "sac")
+    known = set(inspect.signature(_trainer(algorithm)).parameters)
+    unknown = sorted(set(settings) - known - {"algorithm"})
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} for algorithm {algorithm!r}; valid: {sorted(known)}")
+
+
 def train_expert(algorithm: str = "sac", **kwargs: Any) -> dict[str, Any]:
     """Train an RL expert and export it as ``<out_dir>/expert.pt``.
 
@@ -34,15 +57,7 @@ def train_expert(algorithm: str = "sac", **kwargs: Any) -> dict[str, Any]:
     Returns:
         The trainer's summary dict (env steps, best / final evaluation, file paths).
     """
-    if algorithm == "sac":
-        from csa_lightning.experts.sac import train_sac
-
-        return train_sac(**kwargs)
-    if algorithm == "ppo":
-        from csa_lightning.experts.ppo import train_ppo
-
-        return train_ppo(**kwargs)
-    raise ValueError(f"unknown algorithm {algorithm!r}; known: {list(ALGORITHMS)}")
+    return _trainer(algorithm)(**kwargs)
 
 
 def main() -> None:

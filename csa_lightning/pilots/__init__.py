@@ -44,6 +44,16 @@ DEFAULT_EPS["peg"] = {"laggy": 0.60, "noisy": 0.10, "noised": 0.08, "slow": 0.68
 #   0.68: 10; slow 0.78: 25
 DEFAULT_EPS["charger"] = {"laggy": 0.67, "noisy": 0.10, "noised": 0.05, "slow": 0.78}
 
+# The alphas the training-time rollouts sweep (RolloutCallback's default) per task. The lander's
+# actions tolerate sigma(0.4) ~ 1 (its best alphas are 0.2-0.4, README); the ManiSkill tasks are
+# millimetre-precise and the 20K-transition peg run lost its success at alpha 0.4 (action deviation
+# ~0.9 of the unit range), so their grid sits lower (sigma(0.1) ~ 0.017, sigma(0.3) ~ 0.32).
+DEFAULT_ALPHAS: dict[str, tuple[float, ...]] = {
+    "lander": (0.2, 0.3, 0.4),
+    "peg": (0.1, 0.2, 0.3),
+    "charger": (0.1, 0.2, 0.3),
+}
+
 
 class Pilot:
     """The clean expert (eps is ignored); subclasses corrupt `expert_action`."""
@@ -124,4 +134,4 @@ def make_pilot(name: str, expert: TensorDictModule, eps: float, action_low: Sequ
     return cls(expert, eps, action_low, action_high)
 
 
-__all__ = ["DEFAULT_EPS", "PAPER_EPS", "PILOT_NAMES", "LaggyPilot", "NoisedPilot", "NoisyPilot", "Pilot", "SlowPilot", "make_pilot"]
+__all__ = ["DEFAULT_ALPHAS", "DEFAULT_EPS", "PAPER_EPS", "PILOT_NAMES", "LaggyPilot", "NoisedPilot", "NoisyPilot", "Pilot", "SlowPilot", "make_pilot"]
