@@ -233,3 +233,17 @@ def test_train_expert_dispatch():
 
     with pytest.raises(ValueError, match="unknown algorithm"):
         train_expert("dqn")
+
+
+def test_resumed_training_env_continues_the_episode_seed_stream():
+    """A resumed RL run draws fresh episode seeds (no replay of the first episodes, no uint32 overflow)."""
+    from csa_lightning.envs import make_batched_env
+    from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
+    from csa_lightning.experts.sac import seed_training_env
+
+    env = TorchRLBatchedEnv(make_batched_env("lander", 2), seed=3)
+    assert env.reset()["episode_seed"].flatten().tolist() == [3_000_000, 3_000_001]
+    seed_training_env(env, 3, env_steps=27_600, episodes=10, num_envs=2)
+    assert env.reset()["episode_seed"].flatten().tolist() == [3_000_012, 3_000_013]
+    with pytest.raises(ValueError, match="2\\*\\*32"):
+        env.seed_episodes(27_600)

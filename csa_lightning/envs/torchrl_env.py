@@ -1,7 +1,8 @@
 """Any `BatchedEnv` as a TorchRL `EnvBase`, so TorchRL collectors can drive every task.
 
 Episode seeds come from a counter started at `seed * 1_000_000` (reproducible collection, and
-disjoint from evaluation seeds, see `csa_lightning.evaluation.evaluation_seeds`). Outcome flags
+disjoint from evaluation seeds, see `csa_lightning.evaluation.evaluation_seeds`); a resumed run
+continues its stream with `seed_episodes(seed, first_episode)`. Outcome flags
 (`success`, `crash`, `timeout`) are part of the observation spec so they reach the collected data.
 """
 
@@ -18,6 +19,8 @@ from torchrl.envs import EnvBase
 from csa_lightning.envs.base import BatchedEnv
 
 OUTCOME_KEYS = ("success", "crash", "timeout")
+EPISODES_PER_SEED = 1_000_000  # episode seeds of run seed s: s * 1e6 + k
+MAX_EPISODE_SEED = 2**32 - 1  # numpy / SAPIEN seeds are uint32
 
 
 class TorchRLBatchedEnv(EnvBase):
@@ -26,7 +29,7 @@ class TorchRLBatchedEnv(EnvBase):
         self.env = env
         self.spec_info = env.spec
         b, sp = env.num_envs, env.spec
-        self._next_episode_seed = seed * 1_000_000
+        self.seed_episodes(seed)
         self._obs_keys: list[str] | None = None
         probe = env.reset(list(range(b)))  # only to discover the observation keys and sizes
         self._obs_keys = list(probe.keys())
@@ -44,6 +47,16 @@ class TorchRLBatchedEnv(EnvBase):
         )
         self.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32)
         self._episode_seeds = np.zeros(b, dtype=np.int64)
+
+    def seed_episodes(self, seed: int, first_episode: int = 0) -> None:
+        """Episode k of this env's stream (from `first_episode` on) gets seed ``seed * 1e6 + k``."""
+        start = int(seed) * EPISODES_PER_SEED + int(first_episode)
+        if not 0 <= int(first_episode) < EPISODES_PER_SEED or not 0 <= start <= MAX_EPISODE_SEED - EPISODES_PER_SEED:
+            raise ValueError(
+                f"episode seeds must stay in [0, 2**32): seed must be in [0, {MAX_EPISODE_SEED // EPISODES_PER_SEED - 1}] "
+                f"and first_episode in [0, {EPISODES_PER_SEED}), got seed={seed}, first_episode={first_episode}"
+            )
+        self._next_episode_seed = start
 
     def _take_seeds(self, n: int) -> list[int]:
         seeds = list(range(self._next_episode_seed, self._next_episode_seed + n))
@@ -93,4 +106,4 @@ class TorchRLBatchedEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
-            self._next_episode_seed = int(seed) * 1_000_000
+            self.seed_episodes(int(seed))

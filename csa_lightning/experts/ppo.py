@@ -232,7 +232,7 @@ def train_ppo(
     from torchrl.objectives.value import GAE
 
     from csa_lightning.envs import available_envs
-    from csa_lightning.experts.sac import _evaluate, find_batched_env, make_torchrl_env
+    from csa_lightning.experts.sac import _evaluate, find_batched_env, make_torchrl_env, seed_training_env
 
     t_start = time.perf_counter()
     torch.set_num_threads(int(num_threads))
@@ -253,7 +253,8 @@ def train_ppo(
     if isinstance(curriculum, dict):
         curriculum = CurriculumSchedule(**curriculum)
     train_env = env_fn() if env_fn is not None else make_torchrl_env(env, num_envs=num_envs, env_kwargs=env_kwargs)
-    train_env.set_seed(seed + start_steps)
+    seed_training_env(train_env, seed, start_steps, 0 if ckpt is None else int(ckpt["episodes"]),
+                      int(train_env.batch_size.numel()) if len(train_env.batch_size) else 1)
     if curriculum is not None and curriculum_setter is None:
         batched = find_batched_env(train_env)
         if batched is None or not hasattr(batched, "set_success_tolerance"):
@@ -428,12 +429,17 @@ def train_ppo(
                     writer.add_scalar("charts/episode_return", float(np.mean(recent_return)), env_steps)
                 if recent_success:
                     writer.add_scalar("charts/success_rate", float(np.mean(recent_success)), env_steps)
-                writer.add_scalar("charts/env_steps_per_s", env_steps / max(collect_time, 1e-9), env_steps)
-                writer.add_scalar("charts/updates_per_s", updates / max(train_time, 1e-9), env_steps)
+                steps_per_s = (env_steps - start_steps) / max(collect_time, 1e-9)  # this process's steps only
+                updates_per_s = (updates - start_updates) / max(train_time, 1e-9)
+                writer.add_scalar("charts/env_steps_per_s", steps_per_s, env_steps)
+                writer.add_scalar("charts/updates_per_s", updates_per_s, env_steps)
                 for key, val in stats.items():
                     writer.add_scalar(f"losses/{key.removeprefix('loss_')}", val / max(n_mb, 1), env_steps)
                 print(f"[ppo] step {env_steps} upd {updates} ep {episodes} "
-                      f"ret {np.mean(recent_return) if recent_return else float('nan'):.1f}", flush=True)
+                      f"ret {np.mean(recent_return) if recent_return else float('nan'):.2f} "
+                      f"succ {np.mean(recent_success) if recent_success else float('nan'):.2f} "
+                      + (f"tol {curriculum.value:.4g} " if curriculum is not None else "")
+                      + f"env/s {steps_per_s:.0f} upd/s {updates_per_s:.0f}", flush=True)
                 writer.flush()
             out_of_time = max_wall_seconds is not None and time.perf_counter() - t_start >= max_wall_seconds
             if eval_every and env_steps - last_eval >= eval_every and env_steps < total_frames and not out_of_time:
