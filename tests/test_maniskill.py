@@ -240,3 +240,23 @@ def test_sac_on_peg_runs_and_resumes(tmp_path):
     assert action.shape == (3, 7) and bool(torch.isfinite(action).all())
     with pytest.raises(ValueError, match="observation"):
         load_learned_expert(resumed["expert_path"], "charger")
+
+
+def test_a_seed_fixes_the_episode_whatever_ran_before():
+    """Replaying a seed with the same (seeded) pilot gives the same trajectory on the CPU backend."""
+    from csa_lightning.pilots import make_pilot
+
+    env = ManiSkillBatchedEnv("charger", 2, max_episode_steps=60)
+    pilot = make_pilot("noised", make_maniskill_scripted_expert("charger"), 0.05, (-1.0,) * 7, (1.0,) * 7)
+
+    def trajectory():
+        obs, out = env.reset([3, 4]), []
+        pilot.reset(2, 0)
+        for _ in range(60):
+            obs, _, _, _ = env.step(pilot.act(obs))
+            out.append(obs["observation"])
+        return np.stack(out)
+
+    first, second = trajectory(), trajectory()
+    env.close()
+    np.testing.assert_array_equal(first, second)

@@ -60,9 +60,10 @@ Backends:
 * ``physx_cpu`` (default): ManiSkill refuses ``num_envs > 1`` on the CPU backend (RuntimeError:
   "Cannot set the sim backend to 'cpu' and have multiple environments"), so the batch is a list
   of single ManiSkill envs stepped in a loop (one process; parallelise across processes in the
-  collector). Each env reset from seed ``s`` gives the same episode as ``gym.make(...).reset(seed=s)``
-  (the peg task rebuilds its scene with a new peg / hole size on every reset: ~0.1 s per reset;
-  the charger resets in ~3 ms).
+  collector). Each env reset from seed ``s`` gives the same episode as ``gym.make(...).reset(seed=s)``,
+  whatever ran before: the peg task rebuilds its scene with a new peg / hole size on every reset
+  (~0.1 s), and the charger is rebuilt too (``reconfigure_on_reset``, ~0.25 s instead of ~3 ms),
+  because a plain reset keeps PhysX's contact caches and a replayed seed then diverges.
 * ``physx_cuda``: one ManiSkill env with ``num_envs`` parallel sub-scenes, batched torch ops only.
   Done envs keep being simulated (with a zero action) but report their frozen final observation.
   GPU caveats (ManiSkill behaviour): with ``num_envs > 1`` the peg geometry is sampled once at
@@ -215,6 +216,7 @@ class ManiSkillBatchedEnv:
         reward_mode: str = "sparse",
         render_backend: str | None = None,
         success_tolerance: float | None = None,
+        reconfigure_on_reset: bool | None = None,
         **make_kwargs: Any,
     ):
         if num_envs < 1:
@@ -237,6 +239,13 @@ class ManiSkillBatchedEnv:
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill envs)
 
         self._gpu = sim_backend not in ("physx_cpu", "cpu")
+        # A plain CPU reset keeps PhysX's contact / warm-start caches from the previous episode, so
+        # replaying a seed with the same actions diverged (0.43 max obs difference after 80 charger
+        # steps); rebuilding the scene makes a seed fix the episode (~0.25 s per charger reset). The
+        # peg task already rebuilds its scene on every reset (new peg / hole sizes).
+        if reconfigure_on_reset is None:
+            reconfigure_on_reset = not self._gpu and self.task == "charger"
+        self._reset_options = {"reconfigure": True} if reconfigure_on_reset else None
         kwargs = dict(
             obs_mode="state",
             control_mode=control_mode,
@@ -339,7 +348,7 @@ class ManiSkillBatchedEnv:
         else:
             for i, s in zip(idx, seeds):
                 uenv = self._uenvs[i]
-                obs, _ = uenv.reset(seed=s)
+                obs, _ = uenv.reset(seed=s, options=self._reset_options)
                 self._state[i] = _to_numpy(obs).reshape(-1)
                 self._priv[i] = _to_numpy(privileged_state(uenv, self.task)).reshape(-1)
         self._done[idx] = False
