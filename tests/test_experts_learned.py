@@ -243,7 +243,7 @@ def test_resumed_training_env_continues_the_episode_seed_stream():
 
     env = TorchRLBatchedEnv(make_batched_env("lander", 2), seed=3)
     assert env.reset()["episode_seed"].flatten().tolist() == [3_000_000, 3_000_001]
-    seed_training_env(env, 3, env_steps=27_600, episodes=10, num_envs=2)
+    seed_training_env(env, 3, env_steps=27_600, episodes=10)
     assert env.reset()["episode_seed"].flatten().tolist() == [3_000_012, 3_000_013]
     with pytest.raises(ValueError, match="2\\*\\*32"):
         env.seed_episodes(27_600)

@@ -172,8 +172,8 @@ CHARGER_DENSE_MAX = 5.0
 
 def charger_dense_reward(privileged: torch.Tensor, success: torch.Tensor) -> torch.Tensor:
     """float32[n] staged charger reward in [0, 5] from the privileged state (see the docstring)."""
-    tcp_p, obj, goal = privileged[:, 0:3], privileged[:, PRIV_OBJ], privileged[:, 15:22]
-    grasped = privileged[:, 33]
+    tcp_p, obj, goal = privileged[:, PRIV_TCP][:, :3], privileged[:, PRIV_OBJ], privileged[:, PRIV_GOAL]
+    grasped = privileged[:, PRIV_GRASPED]
     reach = 1.0 - torch.tanh(10.0 * torch.linalg.norm(tcp_p - obj[:, :3], dim=1))
     dist = torch.linalg.norm(goal[:, :3] - obj[:, :3], dim=1)
     # angle between unit quaternions (w, x, y, z): 2 acos |<q1, q2>|

@@ -23,8 +23,6 @@ from csa_lightning.versions import library_versions
 
 CALIBRATION_SEED_OFFSET = 900_000_000  # evaluation uses 1_000_000 + seed * 100_000 + i, collection starts at 0
 
-# Table "Surrogate Flaw Parameters" of the paper (its experts; ours differ, hence calibration)
-
 
 def first_below(eps: Sequence[float], success: Sequence[float], threshold: float) -> float | None:
     """The smallest eps (grid sorted ascending) whose success is below `threshold`; None if none is."""

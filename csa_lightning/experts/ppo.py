@@ -253,8 +253,7 @@ def train_ppo(
     if isinstance(curriculum, dict):
         curriculum = CurriculumSchedule(**curriculum)
     train_env = env_fn() if env_fn is not None else make_torchrl_env(env, num_envs=num_envs, env_kwargs=env_kwargs)
-    seed_training_env(train_env, seed, start_steps, 0 if ckpt is None else int(ckpt["episodes"]),
-                      int(train_env.batch_size.numel()) if len(train_env.batch_size) else 1)
+    seed_training_env(train_env, seed, start_steps, 0 if ckpt is None else int(ckpt["episodes"]))
     if curriculum is not None and curriculum_setter is None:
         batched = find_batched_env(train_env)
         if batched is None or not hasattr(batched, "set_success_tolerance"):

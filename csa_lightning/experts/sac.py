@@ -180,15 +180,17 @@ def make_torchrl_env(
     return tenv
 
 
-def seed_training_env(train_env: Any, seed: int, env_steps: int, episodes: int, num_envs: int) -> None:
+def seed_training_env(train_env: Any, seed: int, env_steps: int, episodes: int) -> None:
     """Seed a fresh or resumed training env so that a resume does not replay the first episodes.
 
     The lander's gymnasium env is reseeded with ``seed + env_steps``; a `TorchRLBatchedEnv`
-    continues its episode-seed stream after the ``episodes + num_envs`` seeds already drawn.
+    continues its episode-seed stream after the seeds already drawn (one per finished episode
+    plus one per env for the episodes in flight).
     """
     base = getattr(train_env, "base_env", train_env)
     if hasattr(base, "seed_episodes"):
-        base.seed_episodes(seed, first_episode=0 if env_steps == 0 else episodes + num_envs)
+        in_flight = int(train_env.batch_size.numel())
+        base.seed_episodes(seed, first_episode=0 if env_steps == 0 else episodes + in_flight)
     else:
         train_env.set_seed(seed + env_steps)
 
@@ -366,7 +368,7 @@ def train_sac(
     train_env = make_torchrl_env(env, reward_shaping=reward_shaping, off_pad_reward=off_pad_reward,
                                  num_envs=num_envs, env_kwargs=env_kwargs)
     seed_training_env(train_env, seed, 0 if ckpt is None else int(ckpt["env_steps"]),
-                      0 if ckpt is None else int(ckpt["episodes"]), num_envs)
+                      0 if ckpt is None else int(ckpt["episodes"]))
     action_spec = train_env.action_spec_unbatched
     low, high = action_spec.space.low.clone(), action_spec.space.high.clone()
     obs_dim = int(train_env.observation_spec["observation"].shape[-1])
