@@ -27,12 +27,10 @@ stages:
   student:                     # artefact: {run_dir}/student/checkpoints/best.ckpt (best rollout success)
     config: conf/stages/student.yaml
     reuse: false
-    args:
-      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
-      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
-      # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 300 steps
-      # (DEFAULT_EPS["charger"]): ~10-15 min on 2 idle cores; the stage config validates every 10
-      # epochs, i.e. twice in its 2000 steps (~20 epochs of 200K at batch 2048)
+    # the pipeline passes the teacher / forward checkpoints (teacher_checkpoint, forward_checkpoint)
+    # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 300 steps
+    # (DEFAULT_EPS["charger"]): ~10-15 min on 2 idle cores; the stage config validates every 10
+    # epochs, i.e. twice in its 2000 steps (~20 epochs of 200K at batch 2048)
   ddpm:                        # the predecessor's partial-diffusion baseline; artefact: {run_dir}/ddpm/checkpoints/last.ckpt
     config: conf/stages/ddpm.yaml
     reuse: true

@@ -31,8 +31,6 @@ stages:
     config: conf/stages/student.yaml
     reuse: false
     args:
-      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
-      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
       - --trainer.max_steps=4000               # 2x the default
       - --trainer.check_val_every_n_epoch=40   # one validation, near the end
       # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 300 steps

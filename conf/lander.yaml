@@ -20,9 +20,6 @@ stages:
   student:                     # artefact: {run_dir}/student/checkpoints/best.ckpt (best rollout success)
     config: conf/stages/student.yaml
     reuse: false
-    args:
-      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
-      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
   copilots: [none, csa, csa-joint]

@@ -17,9 +17,6 @@ stages:
   student:
     config: conf/stages/student.yaml
     reuse: true
-    args:
-      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
-      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
   ddpm:
     config: conf/stages/ddpm.yaml
     reuse: true

@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Sequence
+import argparse
+import logging
+from typing import Any, Sequence
 
 import torch
+import yaml
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 OWN_SUBCOMMANDS = {
@@ -60,11 +63,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     from csa_lightning import pipeline
 
     if command in OWN_SUBCOMMANDS:
-        pipeline.run_subcommand(command, rest)
+        run_subcommand(command, rest)
     elif command in LIGHTNING_SUBCOMMANDS:
         config = pipeline.config_path(rest)
         if command == "fit" and config is not None and pipeline.is_pipeline_config(config):
-            pipeline.run_subcommand("fit", rest)
+            run_subcommand("fit", rest)
         else:
             run_lightning_cli(argv)
     else:
@@ -73,9 +76,149 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 def run_lightning_cli(args: Sequence[str]):
     """Run LightningCLI in-process; returns the CLI object (its .trainer, .model, .datamodule)."""
-    from csa_lightning.lightning_cli import CSALightningCLI
+    from csa_lightning.lightning_cli import run_lightning_cli as run
 
-    return CSALightningCLI(args=list(args))
+    return run(args)
+
+
+# --- subcommands over a pipeline config -----------------------------------------------------------
+def _parser(command: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m csa_lightning {command}", description=description)
+    p.add_argument("--config", "-c", required=True, help="a pipeline config, e.g. conf/lander.yaml")
+    p.add_argument("--seed", type=int, default=None, help="override the pipeline seed")
+    p.add_argument("--run_dir", default=None, help="override the run directory")
+    p.add_argument("--data_path", default=None, help="override the dataset path")
+    p.add_argument("--print_config", action="store_true", help="print the resolved pipeline config and exit")
+    return p
+
+
+def _fit(args: Sequence[str]) -> None:
+    from csa_lightning.pipeline import Pipeline
+
+    p = _parser("fit", "Run the whole chain of a pipeline config (collect, stages, evaluation).")
+    p.add_argument("--force", default="", help="comma-separated stages to retrain even if their checkpoint exists")
+    ns, extra = p.parse_known_args(args)
+    pipe = Pipeline(ns.config, ns)
+    if ns.print_config:
+        return _print(pipe)
+    pipe.run(force=[s for s in ns.force.split(",") if s], extra_args=extra)
+
+
+def _collect(args: Sequence[str]) -> None:
+    from csa_lightning.pipeline import Pipeline
+
+    p = _parser("collect", "Collect (or reuse) the expert dataset of a pipeline config.")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    ns = p.parse_args(args)
+    pipe = Pipeline(ns.config, ns)
+    if ns.print_config:
+        return _print(pipe)
+    print(pipe.collect(overwrite=ns.overwrite))
+
+
+def _csv(value: str | None, cast=str) -> list | None:
+    return [cast(v) for v in value.split(",") if v] if value else None
+
+
+def _evaluate(args: Sequence[str]) -> None:
+    from csa_lightning.pipeline import Pipeline
+
+    p = _parser("evaluate", "Evaluate copilots with the surrogate pilots (the paper's protocol).")
+    p.add_argument("--copilots", default=None, help="comma-separated: none,csa,csa-joint,edm-teacher,ddpm")
+    p.add_argument("--pilots", default=None, help="comma-separated pilot names (eps from the config)")
+    p.add_argument("--alphas", default=None, help="comma-separated alphas")
+    p.add_argument("--seeds", type=int, default=None, help="number of evaluation seeds")
+    p.add_argument("--episodes_per_seed", type=int, default=None)
+    p.add_argument("--student", default=None, help="student checkpoint (default: the pipeline's)")
+    p.add_argument("--teacher", default=None)
+    p.add_argument("--forward", default=None)
+    p.add_argument("--ddpm", default=None)
+    p.add_argument("--out_dir", default=None)
+    ns = p.parse_args(args)
+    pipe = Pipeline(ns.config, ns)
+    if ns.print_config:
+        return _print(pipe)
+    checkpoints = {k: v for k, v in (("student", ns.student), ("teacher", ns.teacher), ("forward", ns.forward), ("ddpm", ns.ddpm)) if v}
+    pipe.evaluate({
+        "copilots": _csv(ns.copilots),
+        "pilot_names": _csv(ns.pilots),
+        "alphas": _csv(ns.alphas, _float),
+        "seeds": ns.seeds,
+        "episodes_per_seed": ns.episodes_per_seed,
+        "checkpoints": checkpoints or None,
+        "out_dir": ns.out_dir,
+    })
+
+
+def _calibrate(args: Sequence[str]) -> None:
+    from csa_lightning.pipeline import Pipeline
+
+    p = _parser("calibrate", "Sweep each surrogate pilot's eps and plot success vs eps.")
+    ns = p.parse_args(args)
+    pipe = Pipeline(ns.config, ns)
+    if ns.print_config:
+        return _print(pipe)
+    pipe.calibrate()
+
+
+def _train_expert(args: Sequence[str]) -> None:
+    from csa_lightning.pipeline import Pipeline
+    from csa_lightning.experts.train import check_settings, train_expert
+
+    p = _parser(
+        "train-expert",
+        "Train a TorchRL expert from the config's train_expert section. Any key of that section "
+        "(a keyword of train_sac / train_ppo) can be overridden as --key value, e.g. "
+        "--total_frames 20000 --max_wall_seconds 600.",
+    )
+    ns, extra = p.parse_known_args(args)
+    pipe = Pipeline(ns.config, ns)
+    settings = pipe.train_expert_settings(_parse_overrides(extra))
+    try:
+        check_settings(settings)
+    except ValueError as err:
+        raise SystemExit(f"{ns.config}: train_expert: {err}") from None
+    if ns.print_config:
+        return _print(pipe)
+    train_expert(**settings)
+
+
+SUBCOMMANDS = {"fit": _fit, "collect": _collect, "evaluate": _evaluate, "calibrate": _calibrate, "train-expert": _train_expert}
+
+
+def run_subcommand(command: str, args: Sequence[str]) -> None:
+    logging.basicConfig(level=logging.INFO, format="[%(name)s] %(message)s")
+    if command not in SUBCOMMANDS:  # pragma: no cover
+        raise SystemExit(f"unknown subcommand {command}")
+    SUBCOMMANDS[command](args)
+
+
+def _float(value: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise SystemExit(f"not a number: {value!r}") from None
+
+
+def _parse_overrides(extra: Sequence[str]) -> dict[str, Any]:
+    """``--key value`` / ``--key=value`` pairs; values are YAML (numbers, lists, null)."""
+    out: dict[str, Any] = {}
+    items = list(extra)
+    while items:
+        item = items.pop(0)
+        if not item.startswith("--"):
+            raise SystemExit(f"unexpected argument {item!r}: overrides are --key value")
+        key, eq, value = item[2:].partition("=")
+        if not eq:
+            if not items:
+                raise SystemExit(f"--{key} needs a value")
+            value = items.pop(0)
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def _print(pipe) -> None:
+    yaml.safe_dump(pipe.resolved(), sys.stdout, sort_keys=False)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 from lightning.pytorch.cli import LightningCLI
 
 from csa_lightning.datamodules import TransitionDataModule
@@ -19,3 +21,8 @@ class CSALightningCLI(LightningCLI):
         parser.link_arguments("data.state_dim", "model.init_args.state_dim", apply_on="instantiate")
         parser.link_arguments("data.action_dim", "model.init_args.action_dim", apply_on="instantiate")
         parser.link_arguments("data.normalizer_stats", "model.init_args.normalizer_stats", apply_on="instantiate")
+
+
+def run_lightning_cli(args: Sequence[str]) -> CSALightningCLI:
+    """Run LightningCLI in-process; returns the CLI object (its .trainer, .model, .datamodule)."""
+    return CSALightningCLI(args=list(args))

@@ -1,4 +1,4 @@
-"""The explicit training chain of a pipeline config (e.g. conf/lander.yaml).
+"""The explicit training chain of a pipeline config (e.g. conf/lander.yaml): orchestration only.
 
 A pipeline config names its stages and their artefacts:
   data:     where the expert dataset lives and how it is collected (`collect`)
@@ -6,25 +6,30 @@ A pipeline config names its stages and their artefacts:
             `fit`; its artefact is <run_dir>/<stage>/checkpoints/{best,last}.ckpt and is reused when
             present and `reuse: true`
   evaluate: the final surrogate-vs-copilot table (`evaluate`)
-Every stage gets `--seed_everything <seed>`, the dataset path and the run directory, so one seed
-fixes collection, training and evaluation.
+The task (env, env kwargs, expert, pilots' eps, alphas) is resolved once into a `Task` and handed
+to every stage as a plain value. Every stage gets `--seed_everything <seed>`, the dataset path and
+the run directory, so one seed fixes collection, training and evaluation, and each stage receives
+its upstream checkpoints (`<stage>_checkpoint` init args, e.g. the student's teacher_checkpoint)
+from this pipeline unless its `args:` set them.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import inspect
 import json
 import logging
 import os
 import re
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import yaml
+
+from csa_lightning.tasks import Task
 
 log = logging.getLogger("csa_lightning")
 
@@ -50,7 +55,10 @@ def load_yaml(path: str) -> dict[str, Any]:
     if not os.path.isfile(path):
         raise SystemExit(f"config file not found: {path!r}")
     with open(path) as f:
-        content = yaml.safe_load(f) or {}
+        try:
+            content = yaml.safe_load(f) or {}
+        except yaml.YAMLError as err:
+            raise SystemExit(f"{path}: not a valid YAML config: {str(err).splitlines()[0]}") from None
     if not isinstance(content, dict):
         raise SystemExit(f"{path}: a config must be a YAML mapping")
     return content
@@ -68,7 +76,7 @@ class Pipeline:
                 cfg["seed"] = overrides.seed
             if getattr(overrides, "run_dir", None):
                 cfg["run_dir"] = overrides.run_dir
-        self.seed = int(cfg.get("seed", 0))
+        self.seed = _integer(cfg.get("seed", 0), f"{path}: seed")
         self.run_dir = PLACEHOLDER.sub(lambda m: str(self.seed) if m.group(1) == "seed" else m.group(0), str(cfg.get("run_dir", "runs/default")))
         self.cfg = cfg
         self.data = dict(cfg.get("data") or {})
@@ -85,6 +93,20 @@ class Pipeline:
             if "config" not in stage:
                 raise SystemExit(f"{path}: stages.{name}.config is required (the stage's LightningCLI config)")
             self.stages[name] = stage
+
+    # --- facts --------------------------------------------------------------------------------
+    @property
+    def task(self) -> Task:
+        """The task record, from `data:` (env, env_kwargs, expert) and `evaluate:` (pilots' eps, alphas)."""
+        settings = self.cfg.get("evaluate") or {}
+        return Task(
+            env=self.data.get("env", "lander"),
+            env_kwargs=self.data.get("env_kwargs") or {},
+            expert=self.data.get("expert", "heuristic"),
+            expert_kwargs=self.format(self.data.get("expert_kwargs") or {}),
+            eps=settings.get("pilots"),
+            alphas=settings.get("alphas"),
+        )
 
     def format(self, value: Any) -> Any:
         """Substitute {run_dir}, {seed} and {data_path}; other braces (YAML / JSON values) pass through."""
@@ -114,27 +136,42 @@ class Pipeline:
 
         kwargs = {k: v for k, v in self.data.items()}
         kwargs.setdefault("seed", self.seed)
+        kwargs["expert_kwargs"] = self.task.expert_kwargs
         return collect(**kwargs, overwrite=overwrite)
+
+    def upstream_args(self, name: str, given: Sequence[str]) -> list[str]:
+        """`--model.init_args.<stage>_checkpoint=<artefact>` for every other stage the model takes."""
+        params = _model_init_params(self.stages[name]["config"])
+        out = []
+        for other in self.stages:
+            key = f"--model.init_args.{other}_checkpoint"
+            if other != name and f"{other}_checkpoint" in params and not any(a.startswith(key) for a in given):
+                out.append(f"{key}={self.artefact(other)}")
+        return out
 
     def stage_args(self, name: str, extra_args: Sequence[str] = ()) -> list[str]:
         """The LightningCLI arguments this pipeline runs stage `name` with (printed in the log)."""
-        stage = self.stages[name]
+        stage, task = self.stages[name], self.task
+        own = [str(a) for a in self.format(list(stage.get("args", [])))] + list(extra_args)
         return [
             "fit",
             "--config", stage["config"],
             "--seed_everything", str(self.seed),
             "--data.path", self.data["path"],
-            "--data.env", self.data.get("env", "lander"),
+            "--data.env", task.env,
+            "--data.env_kwargs", json.dumps(dict(task.env_kwargs)),
+            "--data.expert", task.expert,
+            "--data.expert_kwargs", json.dumps(dict(task.expert_kwargs)),
             "--trainer.logger.init_args.save_dir", self.run_dir,
-            *[str(a) for a in self.format(list(stage.get("args", [])))],
-            *extra_args,
+            *self.upstream_args(name, own),
+            *own,
         ]
 
     def fit_stage(self, name: str, extra_args: Sequence[str] = ()) -> Path:
+        from csa_lightning.lightning_cli import run_lightning_cli
+
         args = self.stage_args(name, extra_args)
         log.info("stage %s: python -m csa_lightning %s", name, " ".join(args))
-        from csa_lightning.cli import run_lightning_cli
-
         run_lightning_cli(args)
         artefact = self.artefact(name)
         if not artefact.is_file():
@@ -165,12 +202,58 @@ class Pipeline:
         timings["total"] = time.perf_counter() - t_start
         print("[csa] stage wall times (s): " + json.dumps({k: round(v, 1) for k, v in timings.items()}), flush=True)
 
-    def evaluate(self, overrides: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-        from csa_lightning.evaluation.run import run_evaluation
+    def evaluation_plan(self, overrides: dict[str, Any] | None = None):
+        """The evaluate: section (plus command-line overrides) as a plain `EvaluationPlan`."""
+        from csa_lightning.evaluation.plan import plan_from_settings
 
         settings = self.format(dict(self.cfg.get("evaluate") or {}))
         settings.update({k: v for k, v in (overrides or {}).items() if v is not None})
-        return run_evaluation(self, settings)
+        checkpoints = {name: str(self.artefact(name)) for name in self.stages}
+        checkpoints.update(settings.pop("checkpoints", None) or {})
+        settings.setdefault("out_dir", str(Path(self.run_dir) / "eval"))
+        return plan_from_settings(self.task, self.seed, checkpoints, settings, where=f"{self.path}: evaluate")
+
+    def evaluate(self, overrides: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+        from csa_lightning.evaluation.run import run_evaluation
+
+        return run_evaluation(self.evaluation_plan(overrides))
+
+    def calibrate(self) -> dict[str, Any]:
+        from csa_lightning.evaluation.run import run_calibration
+
+        settings = self.format(dict(self.cfg.get("calibrate") or {}))
+        settings.setdefault("out_dir", str(Path(self.run_dir) / "calibration"))
+        return run_calibration(self.task, self.seed, settings)
+
+    def train_expert_settings(self, overrides: dict[str, Any]) -> dict[str, Any]:
+        settings = self.format(dict(self.cfg.get("train_expert") or {}))
+        if not settings:
+            raise SystemExit(f"{self.path} has no train_expert: section")
+        settings.update(overrides)
+        settings.setdefault("env", self.task.env)
+        settings.setdefault("seed", self.seed)
+        return settings
+
+    def resolved(self) -> dict[str, Any]:
+        """The config as the pipeline runs it (what `--print_config` shows)."""
+        return dict(self.format(dict(self.cfg)), seed=self.seed, run_dir=self.run_dir, data=self.data, task=self.task.to_dict())
+
+
+def _model_init_params(stage_config: str) -> set[str]:
+    """The init arguments of a stage config's model class (imported from its `class_path`)."""
+    model = (load_yaml(stage_config).get("model") or {})
+    class_path = model.get("class_path") if isinstance(model, dict) else None
+    if not class_path or "." not in class_path:
+        return set()
+    module, _, name = class_path.rpartition(".")
+    cls = getattr(importlib.import_module(module), name)
+    return set(inspect.signature(cls.__init__).parameters)
+
+
+def _integer(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SystemExit(f"{where} must be an integer, got {value!r}")
+    return value
 
 
 def _signature_keys(function: str) -> set[str]:
@@ -184,116 +267,3 @@ def _check_keys(where: str, given: dict[str, Any], allowed: set[str]) -> None:
     unknown = set(given) - allowed
     if unknown:
         raise SystemExit(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
-
-
-# --- subcommands ----------------------------------------------------------------------------------
-def _parser(command: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"python -m csa_lightning {command}", description=description)
-    p.add_argument("--config", "-c", required=True, help="a pipeline config, e.g. conf/lander.yaml")
-    p.add_argument("--seed", type=int, default=None, help="override the pipeline seed")
-    p.add_argument("--run_dir", default=None, help="override the run directory")
-    p.add_argument("--data_path", default=None, help="override the dataset path")
-    p.add_argument("--print_config", action="store_true", help="print the resolved pipeline config and exit")
-    return p
-
-
-def run_subcommand(command: str, args: Sequence[str]) -> None:
-    logging.basicConfig(level=logging.INFO, format="[%(name)s] %(message)s")
-    if command == "fit":
-        p = _parser("fit", "Run the whole chain of a pipeline config (collect, stages, evaluation).")
-        p.add_argument("--force", default="", help="comma-separated stages to retrain even if their checkpoint exists")
-        ns, extra = p.parse_known_args(args)
-        pipe = Pipeline(ns.config, ns)
-        if ns.print_config:
-            return _print(pipe)
-        pipe.run(force=[s for s in ns.force.split(",") if s], extra_args=extra)
-    elif command == "collect":
-        p = _parser("collect", "Collect (or reuse) the expert dataset of a pipeline config.")
-        p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-        ns = p.parse_args(args)
-        pipe = Pipeline(ns.config, ns)
-        if ns.print_config:
-            return _print(pipe)
-        print(pipe.collect(overwrite=ns.overwrite))
-    elif command == "evaluate":
-        p = _parser("evaluate", "Evaluate copilots with the surrogate pilots (the paper's protocol).")
-        p.add_argument("--copilots", default=None, help="comma-separated: none,csa,csa-joint,edm-teacher,ddpm")
-        p.add_argument("--pilots", default=None, help="comma-separated pilot names (eps from the config)")
-        p.add_argument("--alphas", default=None, help="comma-separated alphas")
-        p.add_argument("--seeds", type=int, default=None, help="number of evaluation seeds")
-        p.add_argument("--episodes_per_seed", type=int, default=None)
-        p.add_argument("--student", default=None, help="student checkpoint (default: the pipeline's)")
-        p.add_argument("--teacher", default=None)
-        p.add_argument("--forward", default=None)
-        p.add_argument("--ddpm", default=None)
-        p.add_argument("--out_dir", default=None)
-        ns = p.parse_args(args)
-        pipe = Pipeline(ns.config, ns)
-        if ns.print_config:
-            return _print(pipe)
-        overrides = {
-            "copilots": ns.copilots.split(",") if ns.copilots else None,
-            "pilot_names": ns.pilots.split(",") if ns.pilots else None,
-            "alphas": [float(a) for a in ns.alphas.split(",")] if ns.alphas else None,
-            "seeds": ns.seeds,
-            "episodes_per_seed": ns.episodes_per_seed,
-            "checkpoints": {k: v for k, v in (("student", ns.student), ("teacher", ns.teacher), ("forward", ns.forward), ("ddpm", ns.ddpm)) if v},
-            "out_dir": ns.out_dir,
-        }
-        pipe.evaluate(overrides)
-    elif command == "calibrate":
-        p = _parser("calibrate", "Sweep each surrogate pilot's eps and plot success vs eps.")
-        ns = p.parse_args(args)
-        pipe = Pipeline(ns.config, ns)
-        if ns.print_config:
-            return _print(pipe)
-        from csa_lightning.evaluation.run import run_calibration
-
-        run_calibration(pipe, pipe.format(dict(pipe.cfg.get("calibrate") or {})))
-    elif command == "train-expert":
-        p = _parser(
-            "train-expert",
-            "Train a TorchRL expert from the config's train_expert section. Any key of that section "
-            "(a keyword of train_sac / train_ppo) can be overridden as --key value, e.g. "
-            "--total_frames 20000 --max_wall_seconds 600.",
-        )
-        ns, extra = p.parse_known_args(args)
-        pipe = Pipeline(ns.config, ns)
-        settings = pipe.format(dict(pipe.cfg.get("train_expert") or {}))
-        if not settings:
-            raise SystemExit(f"{ns.config} has no train_expert: section")
-        from csa_lightning.experts.train import check_settings, train_expert
-
-        settings.update(_parse_overrides(extra))
-        settings.setdefault("seed", pipe.seed)
-        try:
-            check_settings(settings)
-        except ValueError as err:
-            raise SystemExit(f"{ns.config}: train_expert: {err}") from None
-        if ns.print_config:
-            return _print(pipe)
-        train_expert(**settings)
-    else:  # pragma: no cover
-        raise SystemExit(f"unknown subcommand {command}")
-
-
-def _parse_overrides(extra: Sequence[str]) -> dict[str, Any]:
-    """``--key value`` / ``--key=value`` pairs; values are YAML (numbers, lists, null)."""
-    out: dict[str, Any] = {}
-    items = list(extra)
-    while items:
-        item = items.pop(0)
-        if not item.startswith("--"):
-            raise SystemExit(f"unexpected argument {item!r}: overrides are --key value")
-        key, eq, value = item[2:].partition("=")
-        if not eq:
-            if not items:
-                raise SystemExit(f"--{key} needs a value")
-            value = items.pop(0)
-        out[key] = yaml.safe_load(value)
-    return out
-
-
-def _print(pipe: Pipeline) -> None:
-    resolved = dict(pipe.format(dict(pipe.cfg)), seed=pipe.seed, run_dir=pipe.run_dir, data=pipe.data)
-    yaml.safe_dump(resolved, sys.stdout, sort_keys=False)

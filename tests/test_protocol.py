@@ -11,9 +11,11 @@ from csa_lightning.copilots.base import NoCopilot
 from csa_lightning.copilots.ddpm import DDPMCopilot
 from csa_lightning.copilots.teacher import TeacherCopilot
 from csa_lightning.evaluation.calibrate import calibrate
+from csa_lightning.evaluation.plan import EvaluationPlan
 from csa_lightning.evaluation.protocol import LATENCY_FIELDS, evaluate, strip_nondeterministic
 from csa_lightning.modules.ddpm import DDPMBaseline
 from csa_lightning.modules.teacher import EDMTeacher
+from csa_lightning.tasks import Task
 
 torch.set_num_threads(1)
 ENV_KWARGS = {"max_episode_steps": 100}  # bad copilots would otherwise run lander episodes to 1000 steps
@@ -45,11 +47,18 @@ def copilots(tmp_path_factory):
     }
 
 
-def run(out_dir, copilots):
-    return evaluate(
-        "lander", "heuristic", PILOTS, copilots, ALPHAS, SEEDS, 3, SELECTION, str(out_dir),
-        env_kwargs=ENV_KWARGS, progress=False, latency_repeats=5, latency_warmup=1,
+TASK = Task("lander", ENV_KWARGS, "heuristic")
+
+
+def plan(out_dir, seeds=SEEDS, episodes=3, selection=SELECTION, **kwargs):
+    return EvaluationPlan(
+        task=TASK, out_dir=str(out_dir), pilots=PILOTS, alphas=ALPHAS, seeds=seeds, episodes_per_seed=episodes,
+        selection_seeds=selection, latency_repeats=5, latency_warmup=1, **kwargs,
     )
+
+
+def run(out_dir, copilots):
+    return evaluate(plan(out_dir), copilots, progress=False)
 
 
 def test_evaluate_writes_results_with_schema_and_is_reproducible(tmp_path, copilots):
@@ -97,7 +106,7 @@ def test_evaluate_writes_results_with_schema_and_is_reproducible(tmp_path, copil
 
 def test_evaluate_rejects_overlapping_selection_seeds(tmp_path, copilots):
     with pytest.raises(ValueError, match="disjoint"):
-        evaluate("lander", "heuristic", PILOTS, copilots, ALPHAS, [0, 1], 2, [1], str(tmp_path), env_kwargs=ENV_KWARGS, progress=False)
+        evaluate(plan(tmp_path, seeds=[0, 1], episodes=2, selection=[1]), copilots, progress=False)
 
 
 def test_calibrate_writes_curves(tmp_path, capsys):

@@ -27,8 +27,6 @@ stages:
     config: conf/stages/student.yaml
     reuse: false
     args:
-      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
-      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
       - --data.batch_size=256
       # epochs, not steps, so that the one validation (with its surrogate rollouts) is the last epoch
       - --trainer.max_steps=-1

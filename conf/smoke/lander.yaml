@@ -22,8 +22,6 @@ stages:
     config: conf/stages/student.yaml
     reuse: false
     args:
-      - --model.init_args.teacher_checkpoint={run_dir}/teacher/checkpoints/last.ckpt
-      - --model.init_args.forward_checkpoint={run_dir}/forward/checkpoints/last.ckpt
       - --trainer.max_steps=600
       - --data.batch_size=1024
       - --trainer.check_val_every_n_epoch=30   # one validation (with surrogate rollouts) at the end

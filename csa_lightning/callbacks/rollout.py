@@ -18,7 +18,8 @@ from lightning.pytorch.callbacks import Callback
 from csa_lightning.envs import make_batched_env
 from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
 from csa_lightning.experts import make_expert
-from csa_lightning.pilots import DEFAULT_ALPHAS, DEFAULT_EPS, make_pilot
+from csa_lightning.pilots import make_pilot
+from csa_lightning.tasks import Task
 
 SCORE = "charts/rollout_success"
 
@@ -26,10 +27,10 @@ SCORE = "charts/rollout_success"
 class RolloutCallback(Callback):
     def __init__(
         self,
-        env: str | None = None,  # default: the dataset's env (TransitionDataModule metadata)
-        expert: str | None = None,  # default: the expert that collected the dataset
-        pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: DEFAULT_EPS[env]
-        alphas: Sequence[float] | None = None,  # default: DEFAULT_ALPHAS[env], else (0.2, 0.3, 0.4)
+        env: str | None = None,  # default: the datamodule's task (the pipeline's task record)
+        expert: str | None = None,  # default: the datamodule's task
+        pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: the task's (pilots.DEFAULT_EPS[env])
+        alphas: Sequence[float] | None = None,  # default: the task's (pilots.DEFAULT_ALPHAS[env])
         episodes: int = 20,
         joint: Sequence[bool] = (False, True),
         seed: int = 0,
@@ -50,24 +51,32 @@ class RolloutCallback(Callback):
         self._surrogate: dict[str, dict[str, float]] = {}
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        """Fill what the config left out from the dataset's metadata (the env and expert it came from)."""
-        meta = getattr(trainer.datamodule, "metadata", None) or {}
-        self.env_name = self.env_name or meta.get("env")
-        self.expert_name = self.expert_name or meta.get("expert")
-        if self.env_name is None or self.expert_name is None:
-            raise ValueError("RolloutCallback needs env and expert: set them, or train on a TransitionDataModule dataset")
+        """Fill what the config left out from the datamodule's task record (the pipeline's task)."""
+        task = self._task(trainer)
+        self.env_name = self.env_name or task.env
+        self.expert_name = self.expert_name or task.expert
+        same_env, same_expert = task.env == self.env_name, task.expert == self.expert_name and task.env == self.env_name
         if self.env_kwargs is None:
-            self.env_kwargs = dict(meta.get("env_kwargs") or {}) if meta.get("env") == self.env_name else {}
+            self.env_kwargs = dict(task.env_kwargs) if same_env else {}
         if self.expert_kwargs is None:
-            self.expert_kwargs = dict(meta.get("expert_kwargs") or {}) if meta.get("expert") == self.expert_name else {}
+            self.expert_kwargs = dict(task.expert_kwargs) if same_expert else {}
+        defaults = Task(env=self.env_name)
         if self.pilots is None:
-            if self.env_name not in DEFAULT_EPS:
+            if not defaults.eps:
                 raise ValueError(f"no default pilot eps for env {self.env_name!r}: set RolloutCallback.pilots")
-            self.pilots = dict(DEFAULT_EPS[self.env_name])
+            self.pilots = dict(defaults.eps)
         if self.alphas is None:
-            self.alphas = [float(a) for a in DEFAULT_ALPHAS.get(self.env_name, (0.2, 0.3, 0.4))]
+            self.alphas = list(defaults.alphas)
         if not self.alphas or not all(0.0 < a <= 1.0 for a in self.alphas):
             raise ValueError(f"RolloutCallback.alphas must be a non-empty list in (0, 1], got {self.alphas}")
+
+    def _task(self, trainer: L.Trainer) -> Task:
+        task = getattr(trainer.datamodule, "task", None)
+        if isinstance(task, Task):
+            return task
+        if self.env_name is None or self.expert_name is None:
+            raise ValueError("RolloutCallback needs env and expert: set them, or train on a TransitionDataModule dataset")
+        return Task(env=self.env_name, expert=self.expert_name)
 
     def _setup(self) -> None:
         if self._env is None:

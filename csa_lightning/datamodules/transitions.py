@@ -20,6 +20,7 @@ from torch.utils.data import DataLoader, Dataset
 from csa_lightning.datamodules.collection import read_metadata
 from csa_lightning.envs import env_spec
 from csa_lightning.nets import compute_stats
+from csa_lightning.tasks import Task
 
 
 class TransitionDataset(Dataset):
@@ -53,7 +54,9 @@ class TransitionDataModule(L.LightningDataModule):
         val_fraction: float = 0.05,
         seed: int = 0,
         num_workers: int = 0,  # 2-core machines: loading in the main process is fastest
-        env_kwargs: dict[str, Any] | None = None,
+        env_kwargs: dict[str, Any] | None = None,  # default: those the dataset was collected with
+        expert: str | None = None,  # default: the expert that collected the dataset
+        expert_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -77,6 +80,21 @@ class TransitionDataModule(L.LightningDataModule):
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
 
     # --- facts linked into the modules --------------------------------------------------------
+    @property
+    def task(self) -> Task:
+        """The task this data is for: the given env / expert (the pipeline passes its task record),
+        else what the dataset's metadata records. The rollout callback reads it from here."""
+        meta, hp = self.metadata, self.hparams
+        env = hp.env or meta["env"]
+        same_env = env == meta.get("env")
+        env_kwargs = hp.env_kwargs if hp.env_kwargs is not None else (meta.get("env_kwargs") or {} if same_env else {})
+        expert = hp.expert or (meta.get("expert") if same_env else None)
+        if expert is None:
+            raise ValueError(f"the dataset at {str(self.path)!r} is for env {meta.get('env')!r}: set data.expert for env {env!r}")
+        same_expert = same_env and expert == meta.get("expert")
+        expert_kwargs = hp.expert_kwargs if hp.expert_kwargs is not None else (meta.get("expert_kwargs") or {} if same_expert else {})
+        return Task(env=env, env_kwargs=env_kwargs, expert=expert, expert_kwargs=expert_kwargs)
+
     @property
     def state_dim(self) -> int:
         return int(self.metadata["state_dim"])

@@ -15,10 +15,12 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from csa_lightning.envs import env_spec, make_batched_env
-from csa_lightning.evaluation.protocol import atomic_save_figure, atomic_write_json, derived_seed, new_figure
+from csa_lightning.atomic import atomic_save_figure, atomic_write_json
+from csa_lightning.evaluation.report import new_figure
 from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
 from csa_lightning.experts import make_expert
 from csa_lightning.pilots import PAPER_EPS, make_pilot
+from csa_lightning.seeds import derived_seed
 from csa_lightning.versions import library_versions
 
 CALIBRATION_SEED_OFFSET = 900_000_000  # evaluation uses 1_000_000 + seed * 100_000 + i, collection starts at 0

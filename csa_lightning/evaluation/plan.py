@@ -1,0 +1,134 @@
+"""What an evaluation runs, as plain values: the task, checkpoints, seeds and the output folder.
+
+`evaluate` receives an `EvaluationPlan`, never the pipeline, so a plan can be built by a user's
+script, by `python -m csa_lightning evaluate`, or shipped to a worker process unchanged.
+
+Seeds are *blocks* of the seed streams in `csa_lightning.seeds`: reported seed j is block j of the
+"report" stream and selection seed j is block j of the "selection" stream of the pipeline seed, so
+the episodes that choose alpha are never the episodes that are reported, and neither are ever
+training (collection or callback) episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping, Sequence
+
+from csa_lightning.seeds import BLOCK, MAX_BLOCKS
+from csa_lightning.tasks import Task
+
+# The paper's protocol (sec. 4.3): 10 seeds x 30 episodes reported; alpha chosen on other seeds.
+PAPER_SEEDS, PAPER_EPISODES, SELECTION_SEEDS = 10, 30, 2
+NONE = "none"
+PLAN_KEYS = {"pilots", "pilot_names", "copilots", "alphas", "seeds", "episodes_per_seed", "selection_seeds",
+             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep"}
+
+
+@dataclass(frozen=True)
+class EvaluationPlan:
+    """One evaluation. `seeds` / `selection_seeds` are block indices of the report / selection streams."""
+
+    task: Task
+    out_dir: str
+    pipeline_seed: int = 0
+    pilots: Mapping[str, float] = field(default_factory=dict)  # name -> flaw eps; default task.eps
+    copilots: Sequence[str] = ("none", "csa", "csa-joint")
+    alphas: Sequence[float] = ()  # default task.alphas
+    seeds: Sequence[int] = tuple(range(3))
+    selection_seeds: Sequence[int] = tuple(range(500, 501))
+    episodes_per_seed: int = PAPER_EPISODES
+    checkpoints: Mapping[str, str] = field(default_factory=dict)  # stage -> checkpoint path
+    full_sweep: bool = False  # also report every alpha on the reported seeds (the alpha-sweep figure)
+    workers: int = 1
+    device: str = "cpu"
+    teacher_steps: int = 18  # EDM's Heun steps for the teacher copilot (Karras et al. 2022: 18)
+    latency_repeats: int = 200
+    latency_warmup: int = 20
+
+    def __post_init__(self) -> None:
+        pilots = dict(self.pilots) or dict(self.task.eps)
+        object.__setattr__(self, "pilots", {str(k): float(v) for k, v in pilots.items()})
+        object.__setattr__(self, "alphas", tuple(sorted({float(a) for a in (self.alphas or self.task.alphas)})))
+        object.__setattr__(self, "copilots", tuple(self.copilots))
+        object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        object.__setattr__(self, "selection_seeds", tuple(int(s) for s in self.selection_seeds))
+        object.__setattr__(self, "checkpoints", {str(k): str(v) for k, v in dict(self.checkpoints).items()})
+        validate(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["task"] = self.task.to_dict()
+        return d
+
+
+def _blocks(what: str, value: Any, base: int = 0) -> tuple[int, ...]:
+    """`seeds: 3` means blocks 0, 1, 2; a list names the blocks."""
+    if isinstance(value, bool):
+        raise ValueError(f"{what} must be a count or a list of seed indices, got {value!r}")
+    if isinstance(value, int):
+        return tuple(base + i for i in range(value))
+    if isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        return tuple(value)
+    raise ValueError(f"{what} must be a count or a list of seed indices, got {value!r}")
+
+
+def validate(plan: EvaluationPlan) -> None:
+    if not plan.pilots:
+        raise ValueError(f"no pilots to evaluate: set evaluate.pilots (no default eps for env {plan.task.env!r})")
+    if not plan.seeds:
+        raise ValueError("the evaluation needs at least one reported seed")
+    for what, values in (("seeds", plan.seeds), ("selection_seeds", plan.selection_seeds)):
+        if len(set(values)) != len(values):
+            raise ValueError(f"{what} has duplicates: {list(values)}")
+        if any(not 0 <= v < MAX_BLOCKS for v in values):
+            raise ValueError(f"{what} must be seed indices in [0, {MAX_BLOCKS}), got {list(values)}")
+    overlap = sorted(set(plan.seeds) & set(plan.selection_seeds))
+    if overlap:
+        raise ValueError(f"selection_seeds must be disjoint from the reported seeds; both contain {overlap}")
+    if not 1 <= plan.episodes_per_seed <= BLOCK:
+        raise ValueError(f"episodes_per_seed must be in 1..{BLOCK} (one block of csa_lightning.seeds), got {plan.episodes_per_seed}")
+    for a in plan.alphas:
+        if not 0.0 <= a <= 1.0:
+            raise ValueError(f"alphas must lie in [0, 1], got {a}")
+    if any(c != NONE for c in plan.copilots) and not plan.alphas:
+        raise ValueError("the evaluation needs at least one alpha for the copilots")
+    if isinstance(plan.workers, bool) or not isinstance(plan.workers, int) or plan.workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {plan.workers!r}")
+
+
+def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str, str], settings: Mapping[str, Any], where: str = "evaluate") -> EvaluationPlan:
+    """An `EvaluationPlan` from a config's `evaluate:` section (plus command-line overrides)."""
+    unknown = set(settings) - PLAN_KEYS
+    if unknown:
+        raise SystemExit(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(PLAN_KEYS)}")
+    pilots = dict(settings.get("pilots") or task.eps)
+    if settings.get("pilot_names"):
+        missing = [p for p in settings["pilot_names"] if p not in pilots]
+        if missing:
+            raise SystemExit(f"pilot(s) {missing} have no eps in {where}.pilots ({sorted(pilots)})")
+        pilots = {p: pilots[p] for p in settings["pilot_names"]}
+    if settings.get("env_kwargs"):
+        task = Task(**{**task.to_dict(), "env_kwargs": settings["env_kwargs"]})
+    kwargs: dict[str, Any] = {}
+    for key, cast in (("episodes_per_seed", int), ("teacher_steps", int), ("workers", int), ("device", str), ("full_sweep", bool)):
+        if settings.get(key) is not None:
+            kwargs[key] = cast(settings[key])
+    try:
+        for key in ("seeds", "selection_seeds"):
+            if settings.get(key) is not None:
+                kwargs[key] = _blocks(f"{where}.{key}", settings[key], pipeline_seed * 1000 + (500 if key == "selection_seeds" else 0))
+        return EvaluationPlan(
+            task=task,
+            out_dir=str(settings["out_dir"]),
+            pipeline_seed=int(pipeline_seed),
+            pilots=pilots,
+            copilots=tuple(settings.get("copilots") or ("none", "csa", "csa-joint")),
+            alphas=tuple(float(a) for a in settings.get("alphas") or ()),
+            checkpoints=dict(checkpoints),
+            **kwargs,
+        )
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"{where}: {err}") from None
+
+
+__all__ = ["EvaluationPlan", "PAPER_EPISODES", "PAPER_SEEDS", "SELECTION_SEEDS", "plan_from_settings", "validate"]
