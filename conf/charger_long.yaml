@@ -70,7 +70,7 @@ train_expert:                  # python -m csa_lightning train-expert --config c
   env_kwargs: {reward_mode: normalized_dense, max_episode_steps: 300}
   hidden_sizes: [256, 256]
   lr: 3.0e-4                   # Schulman et al. 2017 / TorchRL PPO example
-  gamma: 0.99
+  discount: 0.99               # TorchRL's gamma
   gae_lambda: 0.95
   clip_epsilon: 0.2
   ppo_epochs: 10

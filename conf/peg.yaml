@@ -65,7 +65,7 @@ train_expert:                  # python -m csa_lightning train-expert --config c
   hidden_sizes: [256, 256]     # ManiSkill / maniskill2-learn SAC: 2x256
   batch_size: 256              # Haarnoja et al. 2018
   lr: 3.0e-4
-  gamma: 0.99
+  discount: 0.99               # TorchRL's gamma
   tau: 0.005
   utd_ratio: 0.5               # CPU budget: half an update per env step
   frames_per_batch: 400        # 50 steps of the 8 envs between update rounds

@@ -163,7 +163,7 @@ def _calibrate(args: Sequence[str]) -> None:
 
 def _train_expert(args: Sequence[str]) -> None:
     from csa_lightning.pipeline import Pipeline
-    from csa_lightning.experts.train import check_settings, train_expert
+    from csa_lightning.rl.train import check_settings, train_expert
 
     p = _parser(
         "train-expert",

@@ -28,7 +28,7 @@ SAC_TINY = dict(
 
 @pytest.fixture(scope="module")
 def sac_run(tmp_path_factory):
-    from csa_lightning.experts.sac import train_sac
+    from csa_lightning.rl.sac import train_sac
 
     out = str(tmp_path_factory.mktemp("sac"))
     summary = train_sac(out_dir=out, total_frames=300, **SAC_TINY)
@@ -93,7 +93,7 @@ def test_expert_matches_training_actor_on_env_observations():
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from csa_lightning.experts.learned import PILOT_OBS_IN_KEYS, build_actor, expert_module, obs_spec_for
-    from csa_lightning.experts.sac import make_torchrl_env
+    from csa_lightning.rl.envs import make_torchrl_env
 
     env = make_torchrl_env("lander", seed=1)
     td = env.rollout(20)  # [20] steps of the random-init actor's inputs
@@ -112,7 +112,7 @@ def test_expert_matches_training_actor_on_env_observations():
 def test_resume_continues_from_saved_step(sac_run, tmp_path):
     import shutil
 
-    from csa_lightning.experts.sac import train_sac
+    from csa_lightning.rl.sac import train_sac
 
     out, first = sac_run
     copy = str(tmp_path / "resumed")
@@ -151,7 +151,7 @@ def test_wrong_env_spec_raises(sac_run, tmp_path):
 def test_pad_shaping_matches_stock_for_centre_pad():
     """With the pad at the centre (goal 0) the re-targeted reward equals the stock one on
     non-terminal steps; terminal rewards follow the outcome."""
-    from csa_lightning.experts.sac import make_lander_gym_env
+    from csa_lightning.rl.envs import make_lander_gym_env
 
     pad = make_lander_gym_env("pad")
     stock = make_lander_gym_env("stock")
@@ -176,7 +176,7 @@ def test_pad_shaping_matches_stock_for_centre_pad():
 
 
 def test_curriculum_schedule():
-    from csa_lightning.experts.ppo import CurriculumSchedule
+    from csa_lightning.rl.ppo import CurriculumSchedule
 
     lin = CurriculumSchedule(start=0.018, end=0.005, mode="linear", warmup_steps=100, duration_steps=1000)
     assert lin.update(0) == pytest.approx(0.018)
@@ -211,7 +211,7 @@ def test_curriculum_schedule():
 
 def test_ppo_runs_on_lander_with_curriculum(tmp_path):
     from csa_lightning.experts.learned import load_learned_expert
-    from csa_lightning.experts.ppo import CurriculumSchedule, train_ppo
+    from csa_lightning.rl.ppo import CurriculumSchedule, train_ppo
 
     seen: list[float] = []
     cur = CurriculumSchedule(start=0.018, end=0.005, mode="linear", duration_steps=256)
@@ -229,7 +229,7 @@ def test_ppo_runs_on_lander_with_curriculum(tmp_path):
 
 
 def test_train_expert_dispatch():
-    from csa_lightning.experts.train import train_expert
+    from csa_lightning.rl.train import train_expert
 
     with pytest.raises(ValueError, match="unknown algorithm"):
         train_expert("dqn")
@@ -239,11 +239,33 @@ def test_resumed_training_env_continues_the_episode_seed_stream():
     """A resumed RL run draws fresh episode seeds (no replay of the first episodes, no uint32 overflow)."""
     from csa_lightning.envs import make_batched_env
     from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
-    from csa_lightning.experts.sac import seed_training_env
+    from csa_lightning.rl.envs import seed_training_env
+    from csa_lightning.seeds import episode_seeds
 
     env = TorchRLBatchedEnv(make_batched_env("lander", 2), seed=3)
-    assert env.reset()["episode_seed"].flatten().tolist() == [3_000_000, 3_000_001]
+    assert env.reset()["episode_seed"].flatten().tolist() == episode_seeds("collection", 3, 2)
     seed_training_env(env, 3, env_steps=27_600, episodes=10)
-    assert env.reset()["episode_seed"].flatten().tolist() == [3_000_012, 3_000_013]
+    assert env.reset()["episode_seed"].flatten().tolist() == episode_seeds("collection", 3, 2, first=12)
     with pytest.raises(ValueError, match="2\\*\\*32"):
         env.seed_episodes(27_600)
+
+
+def test_training_env_pad_shaping_matches_the_gymnasium_reference():
+    """The lander's training reward (a TorchRL transform on the batched env) is the reference shaping."""
+    from csa_lightning.rl.envs import make_lander_gym_env, make_torchrl_env
+
+    env = make_torchrl_env("lander", seed=0)
+    td = env.rollout(400)[0]  # the random-action episode of the first "rl_train" seed
+    env.close()
+    ref = make_lander_gym_env("pad")
+    obs, _ = ref.reset(seed=int(td["episode_seed"][0]))
+    np.testing.assert_allclose(obs["observation"], td["observation"][0].numpy(), atol=1e-6)
+    rewards = []
+    for action in td["action"].numpy():
+        obs, r, terminated, truncated, _ = ref.step(action)
+        rewards.append(r)
+        if terminated or truncated:
+            break
+    assert len(rewards) == td.shape[0] and bool(td["next", "done"][-1])
+    np.testing.assert_allclose(td["next", "reward"][:, 0].numpy(), rewards, atol=1e-3)
+    assert float(td["next", "episode_reward"][-1]) == pytest.approx(sum(rewards), abs=1e-2)

@@ -191,8 +191,8 @@ def test_charger_tolerance_and_dense_reward():
 def test_ppo_with_curriculum_on_charger(tmp_path):
     """A few hundred PPO steps on the charger: the curriculum reaches the env, the expert reloads and acts."""
     from csa_lightning.experts.learned import load_learned_expert
-    from csa_lightning.experts.ppo import train_ppo
-    from csa_lightning.experts.sac import find_batched_env, make_torchrl_env
+    from csa_lightning.rl.ppo import train_ppo
+    from csa_lightning.rl.envs import find_batched_env, make_torchrl_env
 
     built = []
 
@@ -222,7 +222,7 @@ def test_ppo_with_curriculum_on_charger(tmp_path):
 def test_sac_on_peg_runs_and_resumes(tmp_path):
     """The SAC path on a ManiSkill task: batched CPU envs, dense reward, checkpoint, resume, export."""
     from csa_lightning.experts.learned import load_learned_expert
-    from csa_lightning.experts.sac import train_sac
+    from csa_lightning.rl.sac import train_sac
 
     kwargs = dict(env="peg", out_dir=str(tmp_path / "sac"), num_envs=2, env_kwargs={"max_episode_steps": 50},
                   hidden_sizes=(32, 32), batch_size=32, init_random_frames=100, learning_starts=100,

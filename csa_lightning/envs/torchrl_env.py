@@ -1,8 +1,8 @@
 """Any `BatchedEnv` as a TorchRL `EnvBase`, so TorchRL collectors can drive every task.
 
-Episode seeds come from a counter started at `seed * 1_000_000` (reproducible collection, and
-disjoint from evaluation seeds, see `csa_lightning.evaluation.evaluation_seeds`); a resumed run
-continues its stream with `seed_episodes(seed, first_episode)`. Outcome flags
+Episode seeds are drawn in order from one named stream of `csa_lightning.seeds` (``"collection"``
+for expert data, ``"rl_train"`` for RL training), so no two consumers ever replay each other's
+episodes; a resumed run continues its stream with `seed_episodes(seed, first_episode)`. Outcome flags
 (`success`, `crash`, `timeout`) are part of the observation spec so they reach the collected data.
 """
 
@@ -17,21 +17,24 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from csa_lightning.envs.base import BatchedEnv
+from csa_lightning.seeds import episode_seeds
 
 OUTCOME_KEYS = ("success", "crash", "timeout")
-EPISODES_PER_SEED = 1_000_000  # episode seeds of run seed s: s * 1e6 + k
-MAX_EPISODE_SEED = 2**32 - 1  # numpy / SAPIEN seeds are uint32
 
 
 class TorchRLBatchedEnv(EnvBase):
-    def __init__(self, env: BatchedEnv, seed: int = 0) -> None:
+    """`env` behind TorchRL's env API; episode k of its life gets episode k of `stream` for `seed`."""
+
+    def __init__(self, env: BatchedEnv, seed: int = 0, stream: str = "collection") -> None:
         super().__init__(batch_size=torch.Size([env.num_envs]), device="cpu")
         self.env = env
         self.spec_info = env.spec
+        self.stream = stream
         b, sp = env.num_envs, env.spec
         self.seed_episodes(seed)
         self._obs_keys: list[str] | None = None
-        probe = env.reset(list(range(b)))  # only to discover the observation keys and sizes
+        # only to discover the observation keys and sizes: the seeds the first reset will take
+        probe = env.reset(episode_seeds(stream, self._pipeline_seed, b, first=self._next_episode))
         self._obs_keys = list(probe.keys())
         obs_specs: dict[str, Any] = {
             k: Unbounded(shape=(b, v.shape[-1]), dtype=torch.float32) for k, v in probe.items()
@@ -49,18 +52,17 @@ class TorchRLBatchedEnv(EnvBase):
         self._episode_seeds = np.zeros(b, dtype=np.int64)
 
     def seed_episodes(self, seed: int, first_episode: int = 0) -> None:
-        """Episode k of this env's stream (from `first_episode` on) gets seed ``seed * 1e6 + k``."""
-        start = int(seed) * EPISODES_PER_SEED + int(first_episode)
-        if not 0 <= int(first_episode) < EPISODES_PER_SEED or not 0 <= start <= MAX_EPISODE_SEED - EPISODES_PER_SEED:
-            raise ValueError(
-                f"episode seeds must stay in [0, 2**32): seed must be in [0, {MAX_EPISODE_SEED // EPISODES_PER_SEED - 1}] "
-                f"and first_episode in [0, {EPISODES_PER_SEED}), got seed={seed}, first_episode={first_episode}"
-            )
-        self._next_episode_seed = start
+        """Draw the next episodes from episode `first_episode` of this env's stream for pipeline seed
+        `seed` on (a resumed run passes the episodes it already used, so none is replayed)."""
+        try:  # checks the seed and that the stream has an episode left (seeds.py owns the layout)
+            episode_seeds(self.stream, seed, 1, first=first_episode)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"episode seeds must stay in [0, 2**32) (csa_lightning/seeds.py): {err}") from None
+        self._pipeline_seed, self._next_episode = int(seed), int(first_episode)
 
     def _take_seeds(self, n: int) -> list[int]:
-        seeds = list(range(self._next_episode_seed, self._next_episode_seed + n))
-        self._next_episode_seed += n
+        seeds = episode_seeds(self.stream, self._pipeline_seed, n, first=self._next_episode)
+        self._next_episode += n
         return seeds
 
     def _pack(self, obs: dict[str, np.ndarray], info: dict[str, np.ndarray] | None) -> TensorDict:

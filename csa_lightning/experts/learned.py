@@ -1,6 +1,6 @@
 """Learned (RL) experts: the actor architecture shared by SAC / PPO, export and loading.
 
-Training (`csa_lightning.experts.sac`, `csa_lightning.experts.ppo`) uses a TorchRL
+Training (`csa_lightning.rl.sac`, `csa_lightning.rl.ppo`) uses a TorchRL
 `ProbabilisticActor` whose MLP reads ``"pilot_observation"`` (goal and observation concatenated
 by a `CatTensors` env transform, in the order `PILOT_OBS_IN_KEYS`) and parameterises a
 `TanhNormal` over the action box.
@@ -29,7 +29,6 @@ the TanhNormal's deterministic sample (tanh of the Gaussian mean, mapped to the 
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import Any, Sequence
 
 import torch
@@ -37,6 +36,8 @@ from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.nn.distributions import NormalParamExtractor
 from torch import Tensor, nn
+
+from csa_lightning.atomic import atomic_torch_save
 
 EXPERT_FORMAT = "csa_lightning.learned_expert/v1"
 PILOT_OBS_KEY = "pilot_observation"  # goal ++ observation, what the expert's actor reads
@@ -48,11 +49,18 @@ PILOT_OBS_IN_KEYS: tuple[str, ...] = ("goal", "observation")
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
 
 
-def _activation(name: str) -> type[nn.Module]:
-    try:
-        return _ACTIVATIONS[name]
-    except KeyError:
-        raise ValueError(f"unknown activation {name!r}; known: {sorted(_ACTIVATIONS)}") from None
+def mlp(in_dim: int, out_dim: int, hidden_sizes: Sequence[int], activation: str) -> nn.Module:
+    """TorchRL `MLP` by config names: the one network shape of actors and critics (files store names)."""
+    from torchrl.modules import MLP
+
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; known: {sorted(_ACTIVATIONS)}")
+    return MLP(
+        in_features=int(in_dim),
+        out_features=int(out_dim),
+        num_cells=[int(h) for h in hidden_sizes],
+        activation_class=_ACTIVATIONS[activation],
+    )
 
 
 def build_actor(
@@ -72,18 +80,13 @@ def build_actor(
     ``return_log_prob=True`` (PPO) also writes the sampled action's log-probability.
     """
     from torchrl.data import Bounded
-    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+    from torchrl.modules import ProbabilisticActor, TanhNormal
 
     low = torch.as_tensor(action_low, dtype=torch.float32).reshape(-1)
     high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
     action_dim = int(low.numel())
     net = nn.Sequential(
-        MLP(
-            in_features=int(in_dim),
-            out_features=2 * action_dim,
-            num_cells=[int(h) for h in hidden_sizes],
-            activation_class=_activation(activation),
-        ),
+        mlp(in_dim, 2 * action_dim, hidden_sizes, activation),
         NormalParamExtractor(scale_mapping=scale_mapping, scale_lb=float(scale_lb)),
     )
     module = TensorDictModule(net, in_keys=[in_key], out_keys=["loc", "scale"])
@@ -152,22 +155,6 @@ def obs_spec_for(env_name: str, observation_dim: int, goal_dim: int, action_low,
     }
 
 
-def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """`torch.save` to a temp file in the same folder, then rename over `path`."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def export_expert(
     path: str | os.PathLike,
     actor: nn.Module,
@@ -176,9 +163,11 @@ def export_expert(
     algorithm: str,
     meta: dict[str, Any] | None = None,
 ) -> None:
-    """Write the self-contained expert file (see the module docstring), atomically."""
+    """Write the self-contained expert file (see the module docstring), atomically: collection
+    may load ``expert.pt`` while training overwrites it."""
     state = {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()}
     atomic_torch_save(
+        path,
         {
             "format": EXPERT_FORMAT,
             "algorithm": str(algorithm),
@@ -187,7 +176,6 @@ def export_expert(
             "obs_spec": dict(obs_spec),
             "meta": dict(meta or {}),
         },
-        path,
     )
 
 
@@ -243,22 +231,16 @@ def load_learned_expert(path: str, env_name: str) -> TensorDictModule:
     return expert_module(actor, obs_spec, arch.get("input_keys", PILOT_OBS_IN_KEYS))
 
 
-def make_learned_expert(path: str, env_name: str) -> TensorDictModule:
-    """Registry factory: ``make_expert("sac", env_name, path=...)``."""
-    return load_learned_expert(path, env_name)
-
-
 __all__ = [
     "EXPERT_FORMAT",
     "LearnedExpertPolicy",
     "PILOT_OBS_IN_KEYS",
     "PILOT_OBS_KEY",
-    "atomic_torch_save",
     "build_actor",
     "check_obs_spec",
     "expert_module",
     "export_expert",
     "load_learned_expert",
-    "make_learned_expert",
+    "mlp",
     "obs_spec_for",
 ]
