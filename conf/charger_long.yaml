@@ -58,7 +58,6 @@ calibrate:                     # python -m csa_lightning calibrate --config conf
   eps_grid: [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.85, 0.95]
   episodes: 20
   threshold: 30.0              # report the eps where success first drops below 30 % (paper: charger 17-32 %)
-  env_kwargs: {max_episode_steps: 300}
   out_dir: "{run_dir}/calibration"
 train_expert:                  # python -m csa_lightning train-expert --config conf/charger.yaml   (issue 5; resumable)
   algorithm: ppo               # paper sec. 4.2: PPO with curriculum learning for the charger

@@ -24,9 +24,9 @@ evaluate:                      # -> results.json / results.md / alpha_sweep.png 
   pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
   copilots: [none, csa, csa-joint]
   alphas: [0.2, 0.3, 0.4, 0.5]   # the lander's sweet spot is ~0.2-0.35 (sigma 0.1-0.6); widen with --alphas
-  seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10`)
+  seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
   episodes_per_seed: 30
-  selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
+  selection_seeds: 2           # alpha is chosen on 2 x 30 episodes of its own seed stream (csa_lightning.seeds)
   out_dir: "{run_dir}/eval"
 calibrate:                     # python -m csa_lightning calibrate --config conf/lander.yaml
   pilots: [noisy, laggy, noised, slow]

@@ -20,14 +20,14 @@ stages:
   ddpm:
     config: conf/stages/ddpm.yaml
     reuse: true
-    args: [--trainer.max_steps=6000, --data.batch_size=2048]   # predecessor: 30k x 4096; CPU budget
+    # the predecessor's budget, conf/stages/ddpm.yaml: 30k steps x batch 4096
 evaluate:
   pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
   copilots: [none, ddpm, edm-teacher, csa, csa-joint]
   alphas: [0.1, 0.2, 0.3, 0.4, 0.5, 0.7]
-  seeds: 10                    # the paper: 10 seeds x 30 episodes
+  seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
   episodes_per_seed: 30
-  selection_seeds: 2
+  selection_seeds: 2           # alpha is chosen on 2 x 30 episodes of its own seed stream (csa_lightning.seeds)
   out_dir: "{run_dir}/eval_full"
 calibrate:
   pilots: [noisy, laggy, noised, slow]

@@ -34,7 +34,7 @@ stages:
   ddpm:                        # the predecessor's partial-diffusion baseline; artefact: {run_dir}/ddpm/checkpoints/last.ckpt
     config: conf/stages/ddpm.yaml
     reuse: true
-    args: [--trainer.max_steps=6000, --data.batch_size=2048]   # predecessor: 30k x 4096; CPU budget (as conf/lander_full.yaml)
+    # the predecessor's budget, conf/stages/ddpm.yaml: 30k steps x batch 4096
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   # calibrated for our scripted expert (DEFAULT_EPS["peg"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.80, noised 0.20, slow 0.65) assume its own expert
@@ -44,16 +44,15 @@ evaluate:                      # -> results.json / results.md / alpha_sweep.png 
   # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
   # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50
   alphas: [0.1, 0.2, 0.3, 0.4]
-  seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)
-  episodes_per_seed: 10
-  selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
+  seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
+  episodes_per_seed: 30
+  selection_seeds: 2           # alpha is chosen on 2 x 30 episodes of its own seed stream (csa_lightning.seeds)
   out_dir: "{run_dir}/eval"
 calibrate:                     # python -m csa_lightning calibrate --config conf/peg.yaml
   pilots: [noisy, laggy, noised, slow]
   eps_grid: [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.85, 0.95]
   episodes: 20
   threshold: 30.0              # report the eps where success first drops below 30 % (paper: peg 20-40 %)
-  env_kwargs: {max_episode_steps: 200}
   out_dir: "{run_dir}/calibration"
 train_expert:                  # python -m csa_lightning train-expert --config conf/peg.yaml   (issue 5; resumable)
   algorithm: sac               # paper sec. 4.2: SAC for peg insertion

@@ -127,8 +127,12 @@ def _evaluate(args: Sequence[str]) -> None:
     p.add_argument("--copilots", default=None, help="comma-separated: none,csa,csa-joint,edm-teacher,ddpm")
     p.add_argument("--pilots", default=None, help="comma-separated pilot names (eps from the config)")
     p.add_argument("--alphas", default=None, help="comma-separated alphas")
-    p.add_argument("--seeds", type=int, default=None, help="number of evaluation seeds")
-    p.add_argument("--episodes_per_seed", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=None, help="number of reported seeds (the paper: 10)")
+    p.add_argument("--selection_seeds", type=int, default=None, help="number of alpha-selection seeds (default 2)")
+    p.add_argument("--episodes_per_seed", type=int, default=None, help="episodes per seed (the paper: 30)")
+    p.add_argument("--full_sweep", action="store_true", default=None,
+                   help="also report every alpha on the reported seeds (the alpha-sweep figure); default: table mode")
+    p.add_argument("--workers", type=int, default=None, help="processes for the episodes (default: the number of cores)")
     p.add_argument("--student", default=None, help="student checkpoint (default: the pipeline's)")
     p.add_argument("--teacher", default=None)
     p.add_argument("--forward", default=None)
@@ -144,7 +148,10 @@ def _evaluate(args: Sequence[str]) -> None:
         "pilot_names": _csv(ns.pilots),
         "alphas": _csv(ns.alphas, _float),
         "seeds": ns.seeds,
+        "selection_seeds": ns.selection_seeds,
         "episodes_per_seed": ns.episodes_per_seed,
+        "full_sweep": ns.full_sweep,
+        "workers": ns.workers,
         "checkpoints": checkpoints or None,
         "out_dir": ns.out_dir,
     })

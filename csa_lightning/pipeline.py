@@ -211,6 +211,7 @@ class Pipeline:
         checkpoints = {name: str(self.artefact(name)) for name in self.stages}
         checkpoints.update(settings.pop("checkpoints", None) or {})
         settings.setdefault("out_dir", str(Path(self.run_dir) / "eval"))
+        settings.setdefault("workers", os.cpu_count() or 1)
         return plan_from_settings(self.task, self.seed, checkpoints, settings, where=f"{self.path}: evaluate")
 
     def evaluate(self, overrides: dict[str, Any] | None = None) -> list[dict[str, Any]]:

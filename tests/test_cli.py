@@ -47,14 +47,15 @@ def test_smoke_chain_writes_checkpoints_events_and_table(smoke):
 def test_smoke_copilot_beats_the_noisy_surrogate(smoke):
     from csa_lightning import CSACopilot
     from csa_lightning.envs import make_batched_env
-    from csa_lightning.evaluation import evaluation_seeds, rollout
+    from csa_lightning.evaluation import rollout
     from csa_lightning.experts import make_expert
     from csa_lightning.pilots import make_pilot
+    from csa_lightning.seeds import episode_seeds
 
     copilot = CSACopilot.from_checkpoint(smoke["run"] / "student" / "checkpoints" / "best.ckpt", joint=False)
     env = make_batched_env("lander", 40)
     pilot = make_pilot("noisy", make_expert("heuristic", "lander"), 0.3, env.spec.action_low, env.spec.action_high)
-    seeds = evaluation_seeds(11, 40)
+    seeds = episode_seeds("report", 11, 40)
     surrogate = rollout(env, pilot, None, 0.0, seeds, pilot_seed=5).success.mean()
     assisted = max(rollout(env, pilot, copilot, a, seeds, pilot_seed=5).success.mean() for a in (0.2, 0.3, 0.4))
     assert assisted >= surrogate + 0.15, f"copilot {assisted:.2f} vs surrogate {surrogate:.2f}"

@@ -35,15 +35,21 @@ def save_random_checkpoint(module, path):
 
 
 @pytest.fixture(scope="module")
-def copilots(tmp_path_factory):
+def checkpoints(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ckpt")
     torch.manual_seed(0)
-    ddpm_path = save_random_checkpoint(DDPMBaseline(8, 2, hidden_dim=32, num_steps=10), folder / "ddpm.ckpt")
-    teacher_path = save_random_checkpoint(EDMTeacher(8, 2, hidden_dim=32, num_layers=2), folder / "teacher.ckpt")
+    return {
+        "ddpm": str(save_random_checkpoint(DDPMBaseline(8, 2, hidden_dim=32, num_steps=10), folder / "ddpm.ckpt")),
+        "teacher": str(save_random_checkpoint(EDMTeacher(8, 2, hidden_dim=32, num_layers=2), folder / "teacher.ckpt")),
+    }
+
+
+@pytest.fixture(scope="module")
+def copilots(checkpoints):
     return {
         "none": NoCopilot(8, 2),
-        "ddpm": DDPMCopilot.from_checkpoint(ddpm_path, seed=0),
-        "edm-teacher": TeacherCopilot.from_checkpoint(teacher_path, steps=4),
+        "ddpm": DDPMCopilot.from_checkpoint(checkpoints["ddpm"], seed=0),
+        "edm-teacher": TeacherCopilot.from_checkpoint(checkpoints["teacher"], steps=4),
     }
 
 
@@ -57,8 +63,8 @@ def plan(out_dir, seeds=SEEDS, episodes=3, selection=SELECTION, **kwargs):
     )
 
 
-def run(out_dir, copilots):
-    return evaluate(plan(out_dir), copilots, progress=False)
+def run(out_dir, copilots, **kwargs):
+    return evaluate(plan(out_dir, full_sweep=True, **kwargs), copilots, progress=False)
 
 
 def test_evaluate_writes_results_with_schema_and_is_reproducible(tmp_path, copilots):
@@ -104,13 +110,45 @@ def test_evaluate_writes_results_with_schema_and_is_reproducible(tmp_path, copil
     assert strip_nondeterministic(again) == strip_nondeterministic(report)
 
 
-def test_evaluate_rejects_overlapping_selection_seeds(tmp_path, copilots):
-    with pytest.raises(ValueError, match="disjoint"):
-        evaluate(plan(tmp_path, seeds=[0, 1], episodes=2, selection=[1]), copilots, progress=False)
+def test_selection_and_report_episodes_are_disjoint_whatever_their_indices(tmp_path):
+    from csa_lightning.evaluation.protocol import Unit, unit_episode_seeds
+
+    p = plan(tmp_path, seeds=[0, 1], selection=[0, 1])
+    report = {s for b in p.seeds for s in unit_episode_seeds(p, Unit("noisy", "ddpm", 0.2, "report", b))}
+    selection = {s for b in p.selection_seeds for s in unit_episode_seeds(p, Unit("noisy", "ddpm", 0.2, "selection", b))}
+    assert len(report) == len(selection) == 2 * 3 and not report & selection
+
+
+def test_table_mode_reports_one_alpha_per_cell_the_one_selection_chose(tmp_path, copilots):
+    rows = evaluate(plan(tmp_path), copilots, progress=False)
+    report = json.loads((tmp_path / "results.json").read_text())
+    assert report["mode"] == "table"
+    for pilot in PILOTS:
+        for name in ("ddpm", "edm-teacher"):
+            cells = [r for r in rows if r["pilot"] == pilot and r["copilot"] == name]
+            assert len(cells) == 1, cells
+            chosen = [r for r in report["selection_rows"] if r["pilot"] == pilot and r["copilot"] == name]
+            assert len(chosen) == len(ALPHAS)
+            best = max(chosen, key=lambda r: (r["success_mean"], -r["crash_mean"], -r["alpha"]))
+            assert cells[0]["alpha"] == best["alpha"] == report["best_alpha"][pilot][name]
+            lo, hi = cells[0]["success_ci"]
+            assert lo <= cells[0]["success_mean"] <= hi
+            assert set(cells[0]["success_vs_surrogate"]) == {"mean", "ci_low", "ci_high", "excludes_zero"}
+        assert sum(r["copilot"] == "none" for r in rows if r["pilot"] == pilot) == 1
+
+
+def test_parallel_workers_give_the_serial_results(tmp_path, checkpoints):
+    """Two worker processes rebuild the copilots from the plan's checkpoints: same results.json."""
+    kwargs = dict(copilots=("none", "ddpm", "edm-teacher"), checkpoints=checkpoints, teacher_steps=4)
+    evaluate(plan(tmp_path / "serial", workers=1, **kwargs), progress=False)
+    evaluate(plan(tmp_path / "parallel", workers=2, **kwargs), progress=False)
+    serial, parallel = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("serial", "parallel"))
+    assert strip_nondeterministic(serial)["rows"] == strip_nondeterministic(parallel)["rows"]
+    assert serial["best_alpha"] == parallel["best_alpha"]
 
 
 def test_calibrate_writes_curves(tmp_path, capsys):
-    report = calibrate("lander", "heuristic", ["noisy", "slow"], [0.0, 0.5, 1.0], 4, 0, str(tmp_path), threshold=50.0, env_kwargs=ENV_KWARGS, progress=False)
+    report = calibrate(TASK, ["noisy", "slow"], [0.0, 0.5, 1.0], 4, 0, str(tmp_path), threshold=50.0, progress=False)
     assert (tmp_path / "calibration.png").read_bytes()[:4] == b"\x89PNG"
     saved = json.loads((tmp_path / "calibration.json").read_text())
     assert saved["pilots"].keys() == {"noisy", "slow"} and saved["eps_grid"] == [0.0, 0.5, 1.0]

@@ -54,3 +54,28 @@ def test_derived_seeds_are_stable_and_distinct():
     assert seeds.derived_seed(1, "noisy", "pilot") == seeds.derived_seed(1, "noisy", "pilot")
     assert seeds.derived_seed(1, "noisy", "pilot") != seeds.derived_seed(1, "laggy", "pilot")
     assert 0 <= seeds.derived_seed("x", 0.3) < 2**32
+
+
+def test_callback_episodes_are_never_collected_or_reported(tmp_path):
+    """Pipeline seeds 0 and 1: what collection kept, what the callback rolls out, what evaluation reports."""
+    from tensordict import TensorDict
+
+    from csa_lightning.callbacks import RolloutCallback
+    from csa_lightning.datamodules import collect
+    from csa_lightning.evaluation.plan import EvaluationPlan
+    from csa_lightning.evaluation.protocol import Unit, unit_episode_seeds
+    from csa_lightning.tasks import Task
+
+    used: dict[str, set[int]] = {}
+    for s in (0, 1):
+        path = collect(str(tmp_path / f"data{s}"), num_transitions=300, num_envs=4, seed=s, frames_per_env=50, progress=False)
+        used[f"collection/{s}"] = set(TensorDict.load_memmap(str(path / "tensors"))["episode_seed"].tolist())
+        used[f"callback/{s}"] = set(RolloutCallback(episodes=20, seed=s).episode_seeds)
+        plan = EvaluationPlan(task=Task(), out_dir=str(tmp_path), pipeline_seed=s)
+        for split, blocks in (("report", plan.seeds), ("selection", plan.selection_seeds)):
+            used[f"{split}/{s}"] = {e for b in blocks for e in unit_episode_seeds(plan, Unit("noisy", "csa", 0.3, split, b))}
+    assert len(used["report/0"]) == 10 * 30 and len(used["selection/0"]) == 2 * 30 and used["collection/0"]
+    names = sorted(used)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not used[a] & used[b], f"{a} and {b} share episode seeds {sorted(used[a] & used[b])[:5]}"

@@ -36,7 +36,7 @@ stages:
       # by one pilot x 2 variants x 1 alpha x 2 episodes (the list is replaced as a whole)
       - >-
         --trainer.callbacks=[
-        {class_path: csa_lightning.callbacks.RolloutCallback, init_args: {pilots: {noisy: 0.10}, alphas: [0.4], episodes: 2, seed: 0}},
+        {class_path: csa_lightning.callbacks.RolloutCallback, init_args: {pilots: {noisy: 0.10}, alphas: [0.4], episodes: 2}},
         {class_path: lightning.pytorch.callbacks.ModelCheckpoint, init_args: {monitor: charts/rollout_success, mode: max, filename: best, save_last: true, save_top_k: 1, enable_version_counter: false}},
         {class_path: lightning.pytorch.callbacks.LearningRateMonitor, init_args: {logging_interval: step}}]
 evaluate:

@@ -8,6 +8,7 @@ for CSA) is broadcast so that every rank's ModelCheckpoint sees it.
 
 from __future__ import annotations
 
+import os
 from typing import Any, Mapping, Sequence
 
 import lightning as L
@@ -16,9 +17,10 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from csa_lightning.envs import make_batched_env
-from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
+from csa_lightning.evaluation.rollout import rollout
 from csa_lightning.experts import make_expert
 from csa_lightning.pilots import make_pilot
+from csa_lightning.seeds import derived_seed, episode_seeds
 from csa_lightning.tasks import Task
 
 SCORE = "charts/rollout_success"
@@ -33,7 +35,7 @@ class RolloutCallback(Callback):
         alphas: Sequence[float] | None = None,  # default: the task's (pilots.DEFAULT_ALPHAS[env])
         episodes: int = 20,
         joint: Sequence[bool] = (False, True),
-        seed: int = 0,
+        seed: int | None = None,  # default: the pipeline seed (seed_everything, PL_GLOBAL_SEED)
         env_kwargs: dict[str, Any] | None = None,
         expert_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -78,6 +80,19 @@ class RolloutCallback(Callback):
             raise ValueError("RolloutCallback needs env and expert: set them, or train on a TransitionDataModule dataset")
         return Task(env=self.env_name, expert=self.expert_name)
 
+    @property
+    def pipeline_seed(self) -> int:
+        """The seed this callback's stream follows: its own `seed`, else seed_everything's."""
+        return int(self.seed) if self.seed is not None else int(os.environ.get("PL_GLOBAL_SEED", 0))
+
+    @property
+    def episode_seeds(self) -> list[int]:
+        """The "callback" stream of the pipeline seed: never a collection or evaluation episode."""
+        return episode_seeds("callback", self.pipeline_seed, self.episodes)
+
+    def pilot_seed(self, pilot_name: str) -> int:
+        return derived_seed("pilot", "callback", self.pipeline_seed, pilot_name)
+
     def _setup(self) -> None:
         if self._env is None:
             self._env = make_batched_env(self.env_name, self.episodes, **(self.env_kwargs or {}))
@@ -87,14 +102,14 @@ class RolloutCallback(Callback):
         """All rollouts for the current weights; returns flat metrics (also usable outside training)."""
         self._setup()
         env, spec = self._env, self._env.spec
-        seeds = evaluation_seeds(self.seed, self.episodes)
+        seeds = self.episode_seeds
         metrics: dict[str, float] = {}
         best_per_pilot = []
         curves: dict[str, dict[str, list[float]]] = {}
         for pilot_name, eps in self.pilots.items():
             pilot = make_pilot(pilot_name, self._expert, eps, spec.action_low, spec.action_high)
             if pilot_name not in self._surrogate:
-                self._surrogate[pilot_name] = rollout(env, pilot, None, 0.0, seeds, pilot_seed=self.seed).summary()
+                self._surrogate[pilot_name] = rollout(env, pilot, None, 0.0, seeds, pilot_seed=self.pilot_seed(pilot_name)).summary()
             for key in ("success", "crash"):
                 metrics[f"rollout/{pilot_name}/surrogate/{key}"] = self._surrogate[pilot_name][key]
             for joint in self.joint:
@@ -104,7 +119,7 @@ class RolloutCallback(Callback):
                 copilot = pl_module.as_copilot(joint=joint)
                 successes = []
                 for alpha in self.alphas:
-                    summary = rollout(env, pilot, copilot, alpha, seeds, pilot_seed=self.seed).summary()
+                    summary = rollout(env, pilot, copilot, alpha, seeds, pilot_seed=self.pilot_seed(pilot_name)).summary()
                     for key in ("success", "crash", "action_deviation"):
                         metrics[f"rollout/{pilot_name}/{variant}/alpha_{alpha:g}/{key}"] = summary[key]
                     successes.append(summary["success"])

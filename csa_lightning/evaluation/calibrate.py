@@ -3,8 +3,9 @@
 The paper picks each surrogate's flaw eps where its success drops markedly; `calibrate` sweeps
 eps over a grid with the same episode seeds at every eps (common random numbers, so the curve is
 smooth) and reports the first eps at which success falls below `threshold` percent. Calibration
-episode seeds are offset far from the evaluation and data-collection seeds, so choosing eps does
-not look at the episodes that are later reported.
+episodes come from the "calibration" seed stream (csa_lightning.seeds), disjoint from the
+evaluation and data-collection streams, so choosing eps does not look at the episodes that are
+later reported.
 """
 
 from __future__ import annotations
@@ -14,17 +15,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from csa_lightning.envs import env_spec, make_batched_env
 from csa_lightning.atomic import atomic_save_figure, atomic_write_json
 from csa_lightning.evaluation.report import new_figure
-from csa_lightning.evaluation.rollout import evaluation_seeds, rollout
-from csa_lightning.experts import make_expert
+from csa_lightning.evaluation.rollout import rollout
 from csa_lightning.pilots import PAPER_EPS, make_pilot
-from csa_lightning.seeds import derived_seed
+from csa_lightning.seeds import EPISODES_PER_STREAM, derived_seed, describe, episode_seeds
+from csa_lightning.tasks import Task
 from csa_lightning.versions import library_versions
-
-CALIBRATION_SEED_OFFSET = 900_000_000  # evaluation uses 1_000_000 + seed * 100_000 + i, collection starts at 0
-
 
 def first_below(eps: Sequence[float], success: Sequence[float], threshold: float) -> float | None:
     """The smallest eps (grid sorted ascending) whose success is below `threshold`; None if none is."""
@@ -35,15 +32,13 @@ def first_below(eps: Sequence[float], success: Sequence[float], threshold: float
 
 
 def calibrate(
-    env_name: str,
-    expert_name: str,
+    task: Task,
     pilots: Sequence[str],
     eps_grid: Sequence[float],
     episodes: int,
     seed: int,
     out_dir: str,
     threshold: float = 50.0,
-    env_kwargs: Mapping[str, Any] | None = None,
     batch_size: int = 100,
     progress: bool = True,
 ) -> dict:
@@ -52,17 +47,15 @@ def calibrate(
 
     if not pilots:
         raise ValueError("calibrate() needs at least one pilot name")
-    if episodes < 1 or episodes >= 100_000:
-        raise ValueError(f"episodes must be in 1..99999, got {episodes}")
+    if not 1 <= episodes <= EPISODES_PER_STREAM:
+        raise ValueError(f"episodes must be in 1..{EPISODES_PER_STREAM}, got {episodes}")
     grid = sorted({float(e) for e in eps_grid})
     if not grid or grid[0] < 0.0 or grid[-1] > 1.0:
         raise ValueError(f"eps_grid must be a non-empty list of values in [0, 1], got {list(eps_grid)}")
-    env_kwargs = dict(env_kwargs or {})
-    spec = env_spec(env_name, **env_kwargs)
-    expert = make_expert(expert_name, env_name)
-    episode_seeds = evaluation_seeds(int(seed), int(episodes), offset=CALIBRATION_SEED_OFFSET)
-    chunks = [episode_seeds[i : i + batch_size] for i in range(0, len(episode_seeds), batch_size)]
-    envs = {n: make_batched_env(env_name, n, **env_kwargs) for n in sorted({len(c) for c in chunks})}
+    env_name, spec, expert = task.env, task.spec, task.make_expert()
+    calibration_seeds = episode_seeds("calibration", int(seed), int(episodes))
+    chunks = [calibration_seeds[i : i + batch_size] for i in range(0, len(calibration_seeds), batch_size)]
+    envs = {n: task.make_env(n) for n in sorted({len(c) for c in chunks})}
     curves: dict[str, dict[str, Any]] = {}
     try:
         with tqdm(total=len(pilots) * len(grid) * len(chunks), disable=not progress, unit="batch", desc=f"calibrate {env_name}") as bar:
@@ -73,7 +66,7 @@ def calibrate(
                     results = []
                     for j, chunk in enumerate(chunks):
                         bar.set_postfix_str(f"{name} eps={eps:g}")
-                        results.append(rollout(envs[len(chunk)], pilot, None, 0.0, chunk, derived_seed(seed, name, j, "calibration")))
+                        results.append(rollout(envs[len(chunk)], pilot, None, 0.0, chunk, derived_seed("pilot", "calibration", seed, name, j)))
                         bar.update(1)
                     cat = {k: np.concatenate([getattr(r, k) for r in results]) for k in ("success", "crash", "timeout", "episode_return")}
                     curve["success"].append(float(cat["success"].mean() * 100.0))
@@ -88,12 +81,12 @@ def calibrate(
 
     report = {
         "env": env_name,
-        "expert": expert_name,
-        "env_kwargs": env_kwargs,
+        "expert": task.expert,
+        "env_kwargs": dict(task.env_kwargs),
         "threshold": float(threshold),
         "episodes": int(episodes),
         "seed": int(seed),
-        "episode_seeds": f"evaluation_seeds(seed, episodes, offset={CALIBRATION_SEED_OFFSET}): {episode_seeds[0]}..{episode_seeds[-1]}",
+        "episode_seeds": describe("calibration", int(seed), calibration_seeds),
         "eps_grid": grid,
         "pilots": curves,
         "eps_below_threshold": {name: c["eps_below_threshold"] for name, c in curves.items()},
@@ -132,4 +125,4 @@ def plot_calibration(report: Mapping[str, Any], path: str) -> None:
     atomic_save_figure(path, fig)
 
 
-__all__ = ["CALIBRATION_SEED_OFFSET", "PAPER_EPS", "calibrate", "first_below", "plot_calibration"]
+__all__ = ["PAPER_EPS", "calibrate", "first_below", "plot_calibration"]

@@ -34,12 +34,12 @@ class EvaluationPlan:
     pilots: Mapping[str, float] = field(default_factory=dict)  # name -> flaw eps; default task.eps
     copilots: Sequence[str] = ("none", "csa", "csa-joint")
     alphas: Sequence[float] = ()  # default task.alphas
-    seeds: Sequence[int] = tuple(range(3))
-    selection_seeds: Sequence[int] = tuple(range(500, 501))
+    seeds: Sequence[int] = tuple(range(PAPER_SEEDS))
+    selection_seeds: Sequence[int] = tuple(range(SELECTION_SEEDS))
     episodes_per_seed: int = PAPER_EPISODES
     checkpoints: Mapping[str, str] = field(default_factory=dict)  # stage -> checkpoint path
     full_sweep: bool = False  # also report every alpha on the reported seeds (the alpha-sweep figure)
-    workers: int = 1
+    workers: int = 1  # processes for the work units (`evaluate --workers`, default there: the cores)
     device: str = "cpu"
     teacher_steps: int = 18  # EDM's Heun steps for the teacher copilot (Karras et al. 2022: 18)
     latency_repeats: int = 200
@@ -61,12 +61,12 @@ class EvaluationPlan:
         return d
 
 
-def _blocks(what: str, value: Any, base: int = 0) -> tuple[int, ...]:
+def _blocks(what: str, value: Any) -> tuple[int, ...]:
     """`seeds: 3` means blocks 0, 1, 2; a list names the blocks."""
     if isinstance(value, bool):
         raise ValueError(f"{what} must be a count or a list of seed indices, got {value!r}")
     if isinstance(value, int):
-        return tuple(base + i for i in range(value))
+        return tuple(range(value))
     if isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
         return tuple(value)
     raise ValueError(f"{what} must be a count or a list of seed indices, got {value!r}")
@@ -82,9 +82,6 @@ def validate(plan: EvaluationPlan) -> None:
             raise ValueError(f"{what} has duplicates: {list(values)}")
         if any(not 0 <= v < MAX_BLOCKS for v in values):
             raise ValueError(f"{what} must be seed indices in [0, {MAX_BLOCKS}), got {list(values)}")
-    overlap = sorted(set(plan.seeds) & set(plan.selection_seeds))
-    if overlap:
-        raise ValueError(f"selection_seeds must be disjoint from the reported seeds; both contain {overlap}")
     if not 1 <= plan.episodes_per_seed <= BLOCK:
         raise ValueError(f"episodes_per_seed must be in 1..{BLOCK} (one block of csa_lightning.seeds), got {plan.episodes_per_seed}")
     for a in plan.alphas:
@@ -116,7 +113,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
     try:
         for key in ("seeds", "selection_seeds"):
             if settings.get(key) is not None:
-                kwargs[key] = _blocks(f"{where}.{key}", settings[key], pipeline_seed * 1000 + (500 if key == "selection_seeds" else 0))
+                kwargs[key] = _blocks(f"{where}.{key}", settings[key])
         return EvaluationPlan(
             task=task,
             out_dir=str(settings["out_dir"]),

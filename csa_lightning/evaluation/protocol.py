@@ -26,10 +26,10 @@ from csa_lightning.copilots.base import Copilot, NoCopilot
 from csa_lightning.evaluation.copilots import build_copilots, check_dims
 from csa_lightning.evaluation.plan import NONE, EvaluationPlan
 from csa_lightning.evaluation.report import plot_alpha_sweep, plot_fidelity, results_markdown
-from csa_lightning.evaluation.rollout import RolloutResult, evaluation_seeds, rollout
-from csa_lightning.evaluation.stats import aggregate
+from csa_lightning.evaluation.rollout import RolloutResult, rollout
+from csa_lightning.evaluation.stats import aggregate, bootstrap_ci, paired_difference_ci
 from csa_lightning.pilots import make_pilot
-from csa_lightning.seeds import derived_seed
+from csa_lightning.seeds import block_seeds, derived_seed, describe
 from csa_lightning.versions import device_info, library_versions
 
 LATENCY_FIELDS = ("latency_ms_mean", "latency_ms_std")
@@ -49,16 +49,17 @@ class Unit:
 
 # --- seeds of a unit --------------------------------------------------------------------------
 def unit_episode_seeds(plan: EvaluationPlan, unit: Unit) -> list[int]:
-    return evaluation_seeds(unit.seed, plan.episodes_per_seed)
+    """Block `unit.seed` of the split's stream ("selection" or "report") of the pipeline seed."""
+    return block_seeds(unit.split, plan.pipeline_seed, unit.seed, plan.episodes_per_seed)
 
 
 def pilot_seed(plan: EvaluationPlan, unit: Unit) -> int:
     """The pilot's generator seed: the same for every copilot and alpha (common random numbers)."""
-    return derived_seed(unit.seed, unit.pilot, "pilot")
+    return derived_seed("pilot", unit.split, plan.pipeline_seed, unit.seed, unit.pilot)
 
 
 def copilot_seed(plan: EvaluationPlan, unit: Unit) -> int:
-    return derived_seed(unit.seed, unit.copilot, float(unit.alpha), "copilot")
+    return derived_seed("copilot", unit.split, plan.pipeline_seed, unit.seed, unit.copilot, float(unit.alpha))
 
 
 # --- running units ----------------------------------------------------------------------------
@@ -135,22 +136,41 @@ def select_best_alpha(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, 
     return {p: {c: k[2] for c, k in d.items()} for p, d in best.items()}
 
 
-def _plan_units(plan: EvaluationPlan, copilots: Sequence[str], split: str, seeds: Sequence[int]) -> list[Unit]:
-    return [
-        Unit(pilot, name, alpha, split, seed)
-        for pilot in plan.pilots
-        for name in copilots
-        for alpha in ([0.0] if name == NONE else plan.alphas)
-        for seed in seeds
-    ]
+def _units(plan: EvaluationPlan, split: str, seeds: Sequence[int], cells: Sequence[tuple[str, str, float]]) -> list[Unit]:
+    """Units of (pilot, copilot, alpha) cells on each seed of a split."""
+    return [Unit(pilot, copilot, alpha, split, seed) for pilot, copilot, alpha in cells for seed in seeds]
+
+
+def sweep_cells(plan: EvaluationPlan, names: Sequence[str]) -> list[tuple[str, str, float]]:
+    """Every (pilot, copilot, alpha); the bare surrogate once, at alpha 0."""
+    return [(p, c, a) for p in plan.pilots for c in names for a in ([0.0] if c == NONE else plan.alphas)]
+
+
+def table_cells(plan: EvaluationPlan, names: Sequence[str], best: Mapping[str, Mapping[str, float]]) -> list[tuple[str, str, float]]:
+    """The bare surrogate and each copilot at its selected alpha only (Table 1)."""
+    return [(p, c, 0.0 if c == NONE else best[p][c]) for p in plan.pilots for c in names]
 
 
 def _rows(plan: EvaluationPlan, copilots: Mapping[str, Copilot], units: Sequence[Unit], results: Sequence[RolloutResult], seeds: Sequence[int]) -> list[dict]:
-    """One row per (pilot, copilot, alpha), in the order the units were planned."""
+    """One row per (pilot, copilot, alpha), in the order the units were planned; copilot rows carry
+    the paired difference to the bare surrogate on the same episodes."""
     grouped: dict[tuple, list[RolloutResult]] = {}
     for unit, result in zip(units, results):
         grouped.setdefault((unit.pilot, unit.copilot, unit.alpha), []).append(result)
-    return [_row(plan, p, c, copilots[c], a, seeds, rs) for (p, c, a), rs in grouped.items()]
+    rows = [_row(plan, p, c, copilots[c], a, seeds, rs) for (p, c, a), rs in grouped.items()]
+    surrogate = {r["pilot"]: r for r in rows if r["copilot"] == NONE}
+    for r in rows:
+        base = surrogate.get(r["pilot"])
+        if r["copilot"] != NONE and base is not None:
+            seed = _ci_seed(r["pilot"], r["copilot"], r["alpha"])
+            r["success_vs_surrogate"] = paired_difference_ci(r["success_episodes"], base["success_episodes"], seed=seed)
+            r["crash_vs_surrogate"] = paired_difference_ci(r["crash_episodes"], base["crash_episodes"], seed=seed)
+    return rows
+
+
+def _ci_seed(pilot: str, copilot: str, alpha: float) -> int:
+    """The bootstrap's generator: fixed per cell, so results.json is reproducible."""
+    return derived_seed("bootstrap", pilot, copilot, float(alpha))
 
 
 # --- the protocol -----------------------------------------------------------------------------
@@ -158,65 +178,88 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
              progress: bool = True) -> list[dict]:
     """Run the protocol and write results.json, results.md, alpha_sweep.png, fidelity.png into out_dir.
 
-    `copilots` (name -> Copilot) overrides building them from `plan.checkpoints`; it runs in this
-    process only. `executor` (or `plan.workers > 1`) runs the units in other processes, where each
+    Table mode (the default): every alpha runs on the selection seeds, then only the selected alpha
+    per (pilot, copilot) on the reported seeds; `plan.full_sweep` reports every alpha too.
+    `copilots` (name -> Copilot) overrides building them from `plan.checkpoints` and runs in this
+    process. `executor` (or `plan.workers > 1`) runs the units in other processes, where each
     copilot is rebuilt from the plan's checkpoints. Returns the reported rows.
     """
     from tqdm.auto import tqdm
 
     os.makedirs(plan.out_dir, exist_ok=True)  # fail before any work if the folder cannot be made
     spec = plan.task.spec
-    parallel = executor is not None or plan.workers > 1
-    if parallel and copilots is not None:
-        raise ValueError("copilot objects run in this process only: for workers > 1 pass checkpoints in the plan instead")
-    local = UnitRunner(plan, copilots) if not parallel else None
+    parallel = copilots is None and (executor is not None or plan.workers > 1)
+    local = None if parallel else UnitRunner(plan, copilots)
     in_main = local.copilots if local is not None else build_copilots(
         plan.copilots, plan.checkpoints, spec, plan.device, plan.teacher_steps, plan.pipeline_seed)
     in_main = {NONE: NoCopilot(spec.state_dim, spec.action_dim), **in_main}
     check_dims(in_main, spec)
-    names = [c for c in plan.copilots if c != NONE] if copilots is None else [c for c in in_main if c != NONE]
-    names = [NONE, *names]
-    selection_units = _plan_units(plan, names, "selection", plan.selection_seeds) if plan.selection_seeds else []
-    report_units = _plan_units(plan, names, "report", plan.seeds)
-    own_pool = _process_pool(plan.workers) if executor is None and parallel else None
+    names = [NONE, *[c for c in (plan.copilots if copilots is None else in_main) if c != NONE]]
+    select = bool(plan.selection_seeds) and len(plan.alphas) > 1 and len(names) > 1
+    selection_units = _units(plan, "selection", plan.selection_seeds, sweep_cells(plan, names)) if select else []
+    sweep_report = plan.full_sweep or not select
+    report_cells = len(sweep_cells(plan, names)) if sweep_report else len(names) * len(plan.pilots)
+    own_pool = _process_pool(plan.workers) if parallel and executor is None else None
+    pool = executor or own_pool
     try:
-        with tqdm(total=len(selection_units) + len(report_units), disable=not progress, unit="batch",
+        with tqdm(total=len(selection_units) + report_cells * len(plan.seeds), disable=not progress, unit="batch",
                   desc=f"evaluate {plan.task.env}", dynamic_ncols=True) as bar:
-            pool = executor or own_pool
-            selection_rows = _rows(plan, in_main, selection_units, run_units(plan, selection_units, local, pool, bar), plan.selection_seeds) if selection_units else []
+            selection_rows = _rows(plan, in_main, selection_units, run_units(plan, selection_units, local, pool, bar), plan.selection_seeds) if select else []
+            if select:
+                best = select_best_alpha(selection_rows)
+                cells = sweep_cells(plan, names) if plan.full_sweep else table_cells(plan, names, best)
+            else:
+                cells = sweep_cells(plan, names)
+            report_units = _units(plan, "report", plan.seeds, cells)
             rows = _rows(plan, in_main, report_units, run_units(plan, report_units, local, pool, bar), plan.seeds)
+            if not select:
+                best = select_best_alpha(rows)
     finally:
         if own_pool is not None:
             own_pool.shutdown()
         if local is not None:
             local.close()
-    latency = {}
+    latency: dict[tuple[str, float], tuple[float | None, float | None]] = {}
     for row in rows:
         key = (row["copilot"], row["alpha"])
         if key not in latency:
             latency[key] = _latency(in_main[row["copilot"]], row["copilot"], row["alpha"], plan.latency_repeats, plan.latency_warmup)
         row["latency_ms_mean"], row["latency_ms_std"] = latency[key]
-    report = _report(plan, in_main, names, rows, selection_rows)
+    report = _report(plan, in_main, names, rows, selection_rows, best, select)
     write_outputs(plan.out_dir, report)
     return rows
 
 
-def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequence[str], rows: list[dict], selection_rows: list[dict]) -> dict[str, Any]:
-    best = select_best_alpha(selection_rows if selection_rows else rows)
+def _alpha_selection(plan: EvaluationPlan, select: bool) -> str:
+    if select:
+        return "selection_seeds (the 'selection' seed stream, disjoint from the reported 'report' stream)"
+    if len(plan.alphas) <= 1:
+        return "one alpha: nothing to select"
+    return "evaluation_seeds (no selection_seeds given: optimistic)"
+
+
+def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequence[str], rows: list[dict], selection_rows: list[dict],
+            best: Mapping[str, Mapping[str, float]], select: bool) -> dict[str, Any]:
+    streams = {split: describe(split, plan.pipeline_seed, [s for b in blocks for s in block_seeds(split, plan.pipeline_seed, b, plan.episodes_per_seed)])
+               for split, blocks in (("report", plan.seeds), ("selection", plan.selection_seeds if select else ()))}
     return {
         "env": plan.task.env,
         "expert": plan.task.expert,
         "env_kwargs": dict(plan.task.env_kwargs),
+        "pipeline_seed": int(plan.pipeline_seed),
         "pilots": dict(plan.pilots),
         "copilots": {name: {"class": type(copilots[name]).__name__, "extra_calls_per_act": copilots[name].extra_calls(max(plan.alphas, default=0.0))} for name in names},
         "alphas": list(plan.alphas),
+        "mode": "full_sweep" if plan.full_sweep or not select else "table",
         "episodes_per_seed": int(plan.episodes_per_seed),
         "evaluation_seeds": list(plan.seeds),
-        "selection_seeds": list(plan.selection_seeds),
-        "episode_seeds": "evaluation_seeds(seed, episodes_per_seed) = 1_000_000 + seed * 100_000 + i, i < episodes_per_seed",
-        "alpha_selection": "selection_seeds (disjoint from evaluation_seeds)" if selection_rows else "evaluation_seeds (no selection_seeds given: optimistic)",
+        "selection_seeds": list(plan.selection_seeds) if select else [],
+        "episode_seeds": "seed j of a split is block j of its stream: csa_lightning.seeds.block_seeds(split, pipeline_seed, j, episodes_per_seed)",
+        "seed_streams": streams,
+        "alpha_selection": _alpha_selection(plan, select),
         "best_alpha": best,
         "std": "population std (ddof 0) over seeds of the per-seed rate",
+        "ci": "95% percentile bootstrap of the mean rate, episodes resampled within seeds (csa_lightning.evaluation.stats)",
         "nondeterministic_fields": list(LATENCY_FIELDS),
         "rows": rows,
         "selection_rows": selection_rows,
@@ -234,18 +277,24 @@ def write_outputs(out_dir: str, report: Mapping[str, Any]) -> None:
 
 def _row(plan: EvaluationPlan, pilot_name: str, copilot_name: str, copilot: Copilot, alpha: float, seeds: Sequence[int], results: Sequence[RolloutResult]) -> dict:
     agg = aggregate([r.summary() for r in results])
+    success = [r.success.astype(int).tolist() for r in results]
+    crash = [r.crash.astype(int).tolist() for r in results]
+    ci_seed = _ci_seed(pilot_name, copilot_name, alpha)
     return {
         "env": plan.task.env,
         "pilot": pilot_name,
         "eps": float(plan.pilots[pilot_name]),
         "copilot": copilot_name,
         "alpha": float(alpha),
+        "sigma": _sigma(copilot, alpha),
         "seeds": list(seeds),
         "episodes_per_seed": int(plan.episodes_per_seed),
         "success_mean": agg["success_mean"],
         "success_std": agg["success_std"],
+        "success_ci": list(bootstrap_ci(success, seed=ci_seed)),
         "crash_mean": agg["crash_mean"],
         "crash_std": agg["crash_std"],
+        "crash_ci": list(bootstrap_ci(crash, seed=ci_seed)),
         "timeout_mean": agg["timeout_mean"],
         "return_mean": agg["return_mean"],
         "action_deviation_mean": agg["action_deviation_mean"],
@@ -257,7 +306,15 @@ def _row(plan: EvaluationPlan, pilot_name: str, copilot_name: str, copilot: Copi
         "length_mean": agg["length_mean"],
         "success_per_seed": agg["success_per_seed"],
         "crash_per_seed": agg["crash_per_seed"],
+        "success_episodes": success,
+        "crash_episodes": crash,
     }
+
+
+def _sigma(copilot: Copilot, alpha: float) -> float | None:
+    """The noise level the copilot denoises from at this alpha (None for copilots without one)."""
+    fn = getattr(copilot, "sigma", None)
+    return float(fn(alpha)) if callable(fn) and alpha > 0 else None
 
 
 def _latency(copilot: Copilot, name: str, alpha: float, repeats: int, warmup: int) -> tuple[float | None, float | None]:

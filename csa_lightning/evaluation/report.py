@@ -38,37 +38,56 @@ def _md_table(header: Sequence[str], body: Iterable[Sequence[Any]]) -> list[str]
     return lines
 
 
-def results_markdown(report: Mapping[str, Any]) -> str:
-    rows = report["rows"]
-    seeds, sel = report["evaluation_seeds"], report["selection_seeds"]
-    n = report["episodes_per_seed"]
-    dev = report["device"]
-    lines = [
+def _ci(row: Mapping[str, Any], metric: str) -> str:
+    ci = row.get(f"{metric}_ci")
+    return f"[{ci[0]:.1f}, {ci[1]:.1f}]" if ci else "--"
+
+
+def _paired(row: Mapping[str, Any], metric: str = "success") -> str:
+    """Copilot minus surrogate on the same episodes, in points; * where its 95% interval excludes 0."""
+    d = row.get(f"{metric}_vs_surrogate")
+    if not d:
+        return "--"
+    return f"{d['mean']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]" + ("*" if d["excludes_zero"] else "")
+
+
+def sweep_rows(report: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """The rows holding every alpha: the reported ones in a full sweep, else the selection ones."""
+    return report["rows"] if report.get("mode", "full_sweep") == "full_sweep" or not report["selection_rows"] else report["selection_rows"]
+
+
+def _header(report: Mapping[str, Any]) -> list[str]:
+    seeds, sel, n, dev = report["evaluation_seeds"], report["selection_seeds"], report["episodes_per_seed"], report["device"]
+    selection = (
+        f"The alpha of each (pilot, copilot) was chosen on {len(sel)} selection seeds x {n} episodes, drawn from a seed "
+        "stream disjoint from the reported one (csa_lightning.seeds), so the table is not fitted to the episodes it reports."
+        if report["selection_rows"] else f"Alpha selection: {report.get('alpha_selection', 'on the reported seeds (optimistic)')}."
+    )
+    return [
         f"# Evaluation: {report['env']} (expert: {report['expert']})",
         "",
-        f"Reported on {len(seeds)} seeds {seeds} x {n} episodes each ({len(seeds) * n} episodes per row); "
-        "success, crash and timeout in %, mean ± std over seeds (population std of the per-seed rate).",
-        (
-            f"The best alpha per (pilot, copilot) was chosen on the selection seeds {sel}, which are disjoint from the "
-            "reported seeds, so the Table 1 numbers are not fitted to the seeds they are reported on."
-            if report["selection_rows"]
-            else "No selection seeds were given: the best alpha was chosen on the reported seeds themselves (optimistic)."
-        ),
+        f"Reported on {len(seeds)} seeds x {n} episodes each ({len(seeds) * n} episodes per row); success, crash and timeout "
+        "in %, mean ± std over seeds (population std of the per-seed rate), and a 95% bootstrap interval (episodes "
+        "resampled within seeds). Δ vs surrogate: the copilot minus the bare surrogate on the same episodes (paired, "
+        "common random numbers), in points, with its 95% interval; * where the interval excludes 0.",
+        selection,
         f"Inference time: median ± std wall time of one `act` call at batch 1 on {dev['name']} ({dev['description']}, "
         f"{dev['torch_num_threads']} torch threads), after warm-up. NFE: denoiser calls per action "
         "(CSA-dagger / joint variants add one forward-model call).",
         "",
-        "## Table 1 layout (each copilot at its best alpha)",
-        "",
     ]
-    best = report["best_alpha"]
+
+
+def _table1(report: Mapping[str, Any]) -> list[str]:
+    best, rows = report["best_alpha"], report["rows"]
     index = {(r["pilot"], r["copilot"], r["alpha"]): r for r in rows}
     body = []
     for pilot, eps in report["pilots"].items():
-        surrogate = index.get((pilot, NONE, 0.0))
         label = f"{pilot} (eps {eps:g})"
+        surrogate = index.get((pilot, NONE, 0.0))
         if surrogate is not None:
-            body.append([label, "Surrogate", "--", _pm(surrogate["success_mean"], surrogate["success_std"]), _pm(surrogate["crash_mean"], surrogate["crash_std"]), "--", "--"])
+            body.append([label, "Surrogate", "--", _pm(surrogate["success_mean"], surrogate["success_std"]), _ci(surrogate, "success"),
+                         _pm(surrogate["crash_mean"], surrogate["crash_std"]), "--", "--", "--"])
             label = ""
         for copilot in report["copilots"]:
             if copilot == NONE or copilot not in best.get(pilot, {}):
@@ -76,24 +95,31 @@ def results_markdown(report: Mapping[str, Any]) -> str:
             alpha = best[pilot][copilot]
             r = index[(pilot, copilot, alpha)]
             nfe = f"{r['nfe']}" + (f" (+{r['extra_calls']})" if r.get("extra_calls") else "")
-            body.append([label, copilot, f"{alpha:g}", _pm(r["success_mean"], r["success_std"]), _pm(r["crash_mean"], r["crash_std"]), nfe, _pm(r["latency_ms_mean"], r["latency_ms_std"], 3)])
+            alpha_text = f"{alpha:g}" + (f" (σ {r['sigma']:.3g})" if r.get("sigma") else "")
+            body.append([label, copilot, alpha_text, _pm(r["success_mean"], r["success_std"]), _ci(r, "success"),
+                         _pm(r["crash_mean"], r["crash_std"]), _paired(r), nfe, _pm(r["latency_ms_mean"], r["latency_ms_std"], 3)])
             label = ""
-    lines += _md_table(["Pilot", "Copilot", "alpha", "Success (%)", "Crash (%)", "NFE", "Inference (ms)"], body)
-    lines += ["", "## Full alpha sweep (reported seeds)", ""]
-    sweep = [
-        [r["pilot"], f"{r['eps']:g}", r["copilot"], f"{r['alpha']:g}", _pm(r["success_mean"], r["success_std"]), _pm(r["crash_mean"], r["crash_std"]),
-         f"{r['timeout_mean']:.2f}", f"{r['return_mean']:.1f}", f"{r['action_deviation_mean']:.4f}", r["nfe"], _pm(r["latency_ms_mean"], r["latency_ms_std"], 3)]
+    header = ["Pilot", "Copilot", "alpha", "Success (%)", "95% CI", "Crash (%)", "Δ success vs surrogate", "NFE", "Inference (ms)"]
+    return ["## Table 1 layout (each copilot at its selected alpha)", "", *_md_table(header, body)]
+
+
+def _sweep_table(title: str, rows: Sequence[Mapping[str, Any]], best: Mapping[str, Mapping[str, float]]) -> list[str]:
+    body = [
+        [r["pilot"], f"{r['eps']:g}", r["copilot"], f"{r['alpha']:g}", _pm(r["success_mean"], r["success_std"]), _ci(r, "success"),
+         _pm(r["crash_mean"], r["crash_std"]), f"{r['timeout_mean']:.2f}", f"{r['action_deviation_mean']:.4f}", r["nfe"],
+         "selected" if best.get(r["pilot"], {}).get(r["copilot"]) == r["alpha"] else ""]
         for r in rows
     ]
-    lines += _md_table(["Pilot", "eps", "Copilot", "alpha", "Success (%)", "Crash (%)", "Timeout (%)", "Return", "Action deviation", "NFE", "Inference (ms)"], sweep)
+    header = ["Pilot", "eps", "Copilot", "alpha", "Success (%)", "95% CI", "Crash (%)", "Timeout (%)", "Action deviation", "NFE", ""]
+    return ["", title, "", *_md_table(header, body)]
+
+
+def results_markdown(report: Mapping[str, Any]) -> str:
+    lines = _header(report) + _table1(report)
+    if report.get("mode", "full_sweep") == "full_sweep":
+        lines += _sweep_table("## Full alpha sweep (reported seeds)", report["rows"], report["best_alpha"])
     if report["selection_rows"]:
-        lines += ["", f"## Alpha selection (selection seeds {sel})", ""]
-        picked = [
-            [r["pilot"], r["copilot"], f"{r['alpha']:g}", _pm(r["success_mean"], r["success_std"]), _pm(r["crash_mean"], r["crash_std"]),
-             "best" if best.get(r["pilot"], {}).get(r["copilot"]) == r["alpha"] else ""]
-            for r in report["selection_rows"]
-        ]
-        lines += _md_table(["Pilot", "Copilot", "alpha", "Success (%)", "Crash (%)", ""], picked)
+        lines += _sweep_table(f"## Alpha selection (selection seeds {report['selection_seeds']})", report["selection_rows"], report["best_alpha"])
     versions = ", ".join(f"{k} {v}" for k, v in report["library_versions"].items())
     lines += ["", f"Libraries: {versions}.", ""]
     return "\n".join(lines)
@@ -116,7 +142,7 @@ def _plot_metric(report: Mapping[str, Any], path: str, metric: str, ylabel: str,
             ax.set_visible(False)
             continue
         pilot = pilots[i]
-        rows = [r for r in report["rows"] if r["pilot"] == pilot]
+        rows = [r for r in sweep_rows(report) if r["pilot"] == pilot]
         for c in copilot_names:
             rs = sorted((r for r in rows if r["copilot"] == c), key=lambda r: r["alpha"])
             if not rs:
@@ -129,8 +155,8 @@ def _plot_metric(report: Mapping[str, Any], path: str, metric: str, ylabel: str,
                 s = np.array([r[std_key] for r in rs], dtype=float)
                 ax.fill_between(x, y - s, y + s, color=colors[c], alpha=0.15, linewidth=0)
             b = best.get(pilot, {}).get(c)
-            if b is not None and metric == "success":
-                rb = next(r for r in rs if r["alpha"] == b)
+            rb = next((r for r in rs if r["alpha"] == b), None)
+            if rb is not None and metric == "success":
                 ax.plot([b], [rb["success_mean"]], marker="*", markersize=13, color=colors[c], markeredgecolor="k", linestyle="none")
         if surrogate_line:
             sur = next((r for r in rows if r["copilot"] == NONE), None)
@@ -149,7 +175,8 @@ def _plot_metric(report: Mapping[str, Any], path: str, metric: str, ylabel: str,
 
 
 def plot_alpha_sweep(report: Mapping[str, Any], path: str) -> None:
-    note = " (* = alpha chosen on the selection seeds)" if report["selection_rows"] else " (* = best alpha)"
+    source = "reported seeds" if sweep_rows(report) is report["rows"] else "selection seeds"
+    note = f" on the {source} (* = alpha chosen on the selection seeds)" if report["selection_rows"] else " (* = best alpha)"
     _plot_metric(report, path, "success", "success rate (%)", f"{report['env']}: success vs assistance{note}", surrogate_line=True)
 
 

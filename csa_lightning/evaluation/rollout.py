@@ -86,8 +86,3 @@ def rollout(env: BatchedEnv, pilot: Pilot, copilot: Copilot | None, alpha: float
         copilot_seconds=copilot_seconds,
         copilot_calls=calls,
     )
-
-
-def evaluation_seeds(base_seed: int, count: int, offset: int = 1_000_000) -> list[int]:
-    """Episode seeds for evaluation: disjoint from data collection's (which start at 0)."""
-    return [offset + base_seed * 100_000 + i for i in range(count)]

@@ -29,14 +29,14 @@ def run_calibration(task: Task, seed: int, settings: Mapping[str, Any]) -> dict[
     unknown = set(settings) - CALIBRATE_KEYS
     if unknown:
         raise SystemExit(f"calibrate: unknown key(s) {sorted(unknown)}; allowed: {sorted(CALIBRATE_KEYS)}")
+    if settings.get("env_kwargs"):
+        task = Task(**{**task.to_dict(), "env_kwargs": settings["env_kwargs"]})
     return calibrate(
-        env_name=task.env,
-        expert_name=task.expert,
+        task,
         pilots=list(settings.get("pilots", ["noisy", "laggy", "noised", "slow"])),
         eps_grid=[float(e) for e in settings.get("eps_grid", [i / 10 for i in range(11)])],
         episodes=int(settings.get("episodes", 50)),
         seed=seed,
         out_dir=str(settings["out_dir"]),
         threshold=float(settings.get("threshold", 50.0)),
-        env_kwargs=settings.get("env_kwargs") or task.env_kwargs or None,
     )
