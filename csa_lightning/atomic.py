@@ -73,7 +73,7 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     recover_directory(target)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f"{target.name}.tmp-", dir=target.parent))
     try:
         yield tmp
     except BaseException:
@@ -81,7 +81,7 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
         raise
     old = None
     if target.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
+        old = Path(tempfile.mkdtemp(prefix=f"{target.name}.old-", dir=target.parent))
         os.replace(target, old / target.name)
     os.replace(tmp, target)
     if old is not None:
@@ -94,11 +94,11 @@ def recover_directory(target: str | os.PathLike) -> None:
     target = Path(target)
     if not target.parent.is_dir():
         return
-    for old in sorted(target.parent.glob(f".{target.name}.old-*")):
+    for old in sorted(target.parent.glob(f"{target.name}.old-*")):
         if not target.exists() and (old / target.name).exists():
             os.replace(old / target.name, target)
         shutil.rmtree(old, ignore_errors=True)
-    for tmp in target.parent.glob(f".{target.name}.tmp-*"):
+    for tmp in target.parent.glob(f"{target.name}.tmp-*"):
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,8 @@ from tqdm.auto import tqdm
 from csa_lightning.envs import env_spec, make_batched_env
 from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
 from csa_lightning.experts import make_expert
+from csa_lightning.atomic import atomic_directory, recover_directory
+from csa_lightning.seeds import describe
 from csa_lightning.versions import library_versions
 
 log = logging.getLogger(__name__)
@@ -33,10 +33,17 @@ DATASET_FORMAT = 1
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The dataset's metadata.json, None if there is none; a corrupt one is a clear error."""
     meta = Path(path) / METADATA
     if not meta.is_file():
         return None
-    return json.loads(meta.read_text())
+    try:
+        content = json.loads(meta.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{meta} is not valid JSON ({err}): the dataset is damaged; collect it again with --overwrite") from None
+    if not isinstance(content, dict):
+        raise ValueError(f"{meta} does not hold a JSON object: the dataset is damaged; collect it again with --overwrite")
+    return content
 
 
 def collect(
@@ -58,12 +65,15 @@ def collect(
     request = {"env": env, "expert": expert, "num_transitions": num_transitions, "seed": seed,
                "env_kwargs": env_kwargs, "expert_kwargs": expert_kwargs}
     target = Path(path)
+    recover_directory(target)  # a kill during a previous swap: put the old dataset back
     existing = read_metadata(target)
     if existing is not None and not overwrite:
         previous = {k: existing.get(k) for k in request}
-        if previous == request:
+        if previous == request and (target / "tensors" / "meta.json").is_file():
             log.info("reusing the dataset at %s (%d transitions)", target, existing["num_transitions"])
             return target
+        if previous == request:
+            raise FileExistsError(f"{target} has a metadata.json but no tensors: it is not a complete dataset; pass overwrite (--overwrite)")
         raise FileExistsError(
             f"{target} holds a dataset collected with different settings:\n  on disk: {previous}\n  asked:   {request}\n"
             "choose another data path, or pass overwrite=True (--overwrite true) to replace it"
@@ -150,6 +160,7 @@ def collect(
         "action_low": list(spec.action_low),
         "action_high": list(spec.action_high),
         "num_transitions": kept,
+        "episode_seeds": describe("collection", seed, np.unique(data["episode_seed"].numpy()).tolist()),
         "episodes_tried": tried,
         "episodes_kept": succeeded,
         "expert_success_rate": succeeded / max(tried, 1),
@@ -157,17 +168,9 @@ def collect(
         "transitions_per_second_kept": kept / max(elapsed, 1e-9),
         "library_versions": library_versions(),
     }
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{target.name}.tmp-", dir=target.parent))
-    try:
+    with atomic_directory(target) as tmp:  # the old dataset survives until the new one is complete
         data.memmap(str(tmp / "tensors"))
         (tmp / METADATA).write_text(json.dumps(metadata, indent=2))
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log.info("collected %d transitions from %d/%d successful episodes in %.1fs -> %s", kept, succeeded, tried, elapsed, target)
     return target
 

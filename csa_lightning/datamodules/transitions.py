@@ -18,6 +18,7 @@ from tensordict import TensorDict
 from torch.utils.data import DataLoader, Dataset
 
 from csa_lightning.datamodules.collection import read_metadata
+from csa_lightning.datamodules.integrity import load_dataset
 from csa_lightning.envs import env_spec
 from csa_lightning.nets import compute_stats
 from csa_lightning.tasks import Task
@@ -109,7 +110,8 @@ class TransitionDataModule(L.LightningDataModule):
 
     @cached_property
     def data(self) -> TensorDict:
-        return TensorDict.load_memmap(str(self.path / "tensors"))
+        """The checked tensors (no unpickling; sizes, rows, dims and finiteness, `integrity.load_dataset`)."""
+        return load_dataset(self.path, self.metadata)
 
     @cached_property
     def split(self) -> tuple[torch.Tensor, torch.Tensor]:
