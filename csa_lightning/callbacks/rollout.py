@@ -73,12 +73,19 @@ class RolloutCallback(Callback):
             raise ValueError(f"RolloutCallback.alphas must be a non-empty list in (0, 1], got {self.alphas}")
 
     def _task(self, trainer: L.Trainer) -> Task:
-        task = getattr(trainer.datamodule, "task", None)
+        """The datamodule's task record; a datamodule with only a dataset `metadata` dict (env,
+        expert) also works; otherwise `env` and `expert` must be set on the callback."""
+        datamodule = getattr(trainer, "datamodule", None)
+        task = getattr(datamodule, "task", None)
         if isinstance(task, Task):
             return task
-        if self.env_name is None or self.expert_name is None:
+        meta = getattr(datamodule, "metadata", None) or {}
+        env, expert = self.env_name or meta.get("env"), self.expert_name or meta.get("expert")
+        if env is None or expert is None:
             raise ValueError("RolloutCallback needs env and expert: set them, or train on a TransitionDataModule dataset")
-        return Task(env=self.env_name, expert=self.expert_name)
+        same = meta.get("env") == env
+        return Task(env=env, env_kwargs=(meta.get("env_kwargs") or {}) if same else {}, expert=expert,
+                    expert_kwargs=(meta.get("expert_kwargs") or {}) if same and meta.get("expert") == expert else {})
 
     @property
     def pipeline_seed(self) -> int:

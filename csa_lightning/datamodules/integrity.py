@@ -77,6 +77,8 @@ def _check_file_sizes(root: Path, folder: Path) -> None:
                 raise _fail(root, f"{folder / 'meta.json'} gives {key} the unknown dtype {entry['dtype']!r}")
             expected = math.prod(int(n) for n in entry["shape"]) * torch.empty((), dtype=dtype).element_size()
             file = folder / f"{key}.memmap"
+            if expected == 0:  # tensordict writes no file for an empty tensor (e.g. goal_dim 0)
+                continue
             size = file.stat().st_size if file.is_file() else -1
             if size < 0:
                 raise _fail(root, f"{file} is missing")
