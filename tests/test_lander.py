@@ -1,4 +1,4 @@
-"""Goal-randomised Lunar Lander, its batched runner and the heuristic expert."""
+"""Goal-randomised Lunar Lander, its batched runner, the heuristic expert and the shared `BatchedEnvBase`."""
 
 from __future__ import annotations
 
@@ -11,11 +11,13 @@ from tensordict import TensorDict
 from csa_lightning.envs import (
     GOAL_LUNAR_LANDER_ID,
     BatchedEnv,
+    EnvSpec,
     GoalLunarLander,
     LanderBatchedEnv,
     env_spec,
     make_batched_env,
 )
+from csa_lightning.envs.base import BatchedEnvBase
 from csa_lightning.experts import LanderHeuristic, make_expert
 
 torch.set_num_threads(1)
@@ -233,3 +235,49 @@ def test_landing_off_the_pad_is_neither_success_nor_crash():
         assert not e.lander.awake and not e.game_over
         assert not e.helipad_x1 <= e.lander.position.x <= e.helipad_x2
         assert not info["crash"][i] and not info["timeout"][i]
+
+
+class _CountdownEnv(BatchedEnvBase):
+    """A task without a simulator: env i ends with outcome `plan[i]` after `after[i]` steps."""
+
+    outcome_keys = ("success", "crash", "timeout")
+
+    def __init__(self, plan, after, max_episode_steps=4):
+        spec = EnvSpec("countdown", 1, 0, 1, (-1.0,), (1.0,), max_episode_steps)
+        super().__init__(len(plan), spec, {"extra": 2})
+        self.plan, self.after, self.calls = plan, after, []
+
+    def _reset_envs(self, env_ids, seeds):
+        self._set_obs(env_ids, observation=np.asarray(seeds, np.float32)[:, None])
+
+    def _step_envs(self, actions, active):
+        self.calls.append(active.tolist())
+        self._obs_buffers["observation"][active] += actions[active]
+        ends = self._elapsed[active] + 1 >= np.asarray(self.after)[active]
+        terminal = {k: ends & np.isin(np.asarray(self.plan)[active], [k, "both"]) for k in ("success", "crash")}
+        return np.ones(active.size, np.float32), terminal
+
+
+def test_batched_env_base_bookkeeping():
+    env = _CountdownEnv(["success", "crash", "both", None], [1, 2, 1, 99], max_episode_steps=3)
+    assert isinstance(env, BatchedEnv)
+    with pytest.raises(RuntimeError, match="never reset"):
+        env.step(np.zeros((4, 1)))
+    obs = env.reset([10, 20, 30, 40])
+    assert set(obs) == {"observation", "goal", "extra"} and obs["extra"].shape == (4, 2)
+    for t in range(4):
+        obs, reward, done, info = env.step(torch.ones(4, 1))  # torch actions are accepted
+    # live envs only reach the task; an ended env keeps its final obs, gets reward 0, stays done
+    assert env.calls == [[0, 1, 2, 3], [1, 3], [3]]
+    np.testing.assert_array_equal(obs["observation"][:, 0], [11, 22, 31, 43])
+    assert done.all() and (reward == 0).all()
+    # exclusive in outcome_keys order (env 2 reported both), timeout after max_episode_steps, sticky
+    assert info["success"].tolist() == [True, False, True, False]
+    assert info["crash"].tolist() == [False, True, False, False]
+    assert info["timeout"].tolist() == [False, False, False, True]
+    assert info["elapsed_steps"].tolist() == [1, 2, 1, 3]
+    env.reset([0], indices=[1])
+    _, _, done, info = env.step(np.zeros((4, 1)))
+    assert done.tolist() == [True, False, True, True] and not info["crash"][1] and info["elapsed_steps"][1] == 1
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros((4, 2)))

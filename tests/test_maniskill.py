@@ -21,10 +21,8 @@ from csa_lightning.envs.maniskill import (  # noqa: E402
     ManiSkillBatchedEnv,
     maniskill_spec,
 )
-from csa_lightning.experts.maniskill_scripted import (  # noqa: E402
-    make_maniskill_scripted_expert,
-    quat_from_matrix,
-)
+from csa_lightning.experts.maniskill_scripted import make_maniskill_scripted_expert  # noqa: E402
+from csa_lightning.experts.maniskill_scripted_geometry import quat_from_matrix  # noqa: E402
 
 DIMS = {"peg": 43, "charger": 46}
 
@@ -119,6 +117,39 @@ def test_quat_from_matrix_half_turns():
     err = torch.minimum((q - ref).abs().amax(-1), (q + ref).abs().amax(-1))
     assert float(err.max()) < 1e-6
 
+
+
+def test_privileged_layout_is_one_contiguous_table():
+    from csa_lightning.envs.maniskill_privileged import PRIVILEGED_FIELDS, PRIVILEGED_INDEX
+
+    columns = []
+    for name, width in PRIVILEGED_FIELDS:
+        index = PRIVILEGED_INDEX[name]
+        columns += [index] if width == 1 else list(range(index.start, index.stop))
+    assert columns == list(range(PRIVILEGED_DIM)) and PRIVILEGED_DIM == 40
+
+
+def test_rebuilds_skip_maniskill_gc_and_collect_dead_scenes_in_batches():
+    """A CPU rebuild skips ManiSkill's full gc.collect(); the dead scenes go every gc_every_rebuilds."""
+    import gc
+
+    import mani_skill.envs.sapien_env as sapien_env
+    from mani_skill.envs.scene import ManiSkillScene
+
+    def scenes():
+        return sum(type(o) is ManiSkillScene for o in gc.get_objects())
+
+    e = ManiSkillBatchedEnv("charger", 2, gc_every_rebuilds=4)
+    try:
+        gc.collect()
+        live = scenes()  # one per env
+        e.reset([0, 1])
+        assert sapien_env.gc is gc  # ManiSkill's module is restored after the reset
+        assert scenes() == live + 2  # the two replaced scenes wait for the batched collection
+        e.reset([2, 3])
+        assert scenes() == live
+    finally:
+        e.close()
 
 @pytest.mark.parametrize("task", ["peg", "charger"])
 def test_scripted_expert_succeeds(task):

@@ -1,15 +1,16 @@
 """Task environments behind one interface (`BatchedEnv`) plus a name -> factory registry.
 
 `make_batched_env("lander", num_envs)` builds a runner; `env_spec("lander")` gives its static
-`EnvSpec` without building any env. Importing this package registers ``csa/GoalLunarLander-v0``
-with gymnasium.
+`EnvSpec` without building any env. A new task subclasses `BatchedEnvBase` (it writes its reset
+and step; the bookkeeping is shared) and calls `register_env`. Importing this package registers
+``csa/GoalLunarLander-v0`` with gymnasium.
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable
 
-from csa_lightning.envs.base import BatchedEnv, EnvSpec
+from csa_lightning.envs.base import BatchedEnv, BatchedEnvBase, EnvSpec
 from csa_lightning.envs.lander import (
     ENV_ID as GOAL_LUNAR_LANDER_ID,
     GoalLunarLander,
@@ -76,6 +77,7 @@ def env_spec(name: str, **kwargs: Any) -> EnvSpec:
 
 __all__ = [
     "BatchedEnv",
+    "BatchedEnvBase",
     "EnvSpec",
     "GOAL_LUNAR_LANDER_ID",
     "GoalLunarLander",

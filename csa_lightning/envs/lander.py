@@ -44,7 +44,7 @@ setting ``info["timeout"]``; construct the class or `LanderBatchedEnv` to change
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -53,7 +53,7 @@ from gymnasium import spaces
 from gymnasium.envs.box2d.lunar_lander import SCALE, VIEWPORT_H, VIEWPORT_W, LunarLander
 from gymnasium.utils import EzPickle
 
-from csa_lightning.envs.base import EnvSpec, reset_targets
+from csa_lightning.envs.base import BatchedEnvBase, EnvSpec
 
 ENV_ID = "csa/GoalLunarLander-v0"
 CHUNKS = 11
@@ -84,18 +84,10 @@ class GoalLunarLander(LunarLander):
     ):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-        super().__init__(
-            render_mode=render_mode,
-            continuous=True,
-            gravity=gravity,
-            enable_wind=enable_wind,
-            wind_power=wind_power,
-            turbulence_power=turbulence_power,
-        )
+        wind = dict(enable_wind=enable_wind, wind_power=wind_power, turbulence_power=turbulence_power)
+        super().__init__(render_mode=render_mode, continuous=True, gravity=gravity, **wind)
         # The stock EzPickle args follow the stock signature; record ours instead.
-        EzPickle.__init__(
-            self, render_mode, max_episode_steps, gravity, enable_wind, wind_power, turbulence_power
-        )
+        EzPickle.__init__(self, render_mode, max_episode_steps, gravity, enable_wind, wind_power, turbulence_power)
         self.max_episode_steps = int(max_episode_steps)
         self.observation_space = spaces.Dict(
             {
@@ -205,76 +197,38 @@ def lander_spec(max_episode_steps: int = 1000) -> EnvSpec:
     )
 
 
-class LanderBatchedEnv:
+class LanderBatchedEnv(BatchedEnvBase):
     """`BatchedEnv` over `num_envs` independent `GoalLunarLander` instances (stepped in a loop).
 
     Envs whose episode ended ignore their action, keep their final observation, and report
-    reward 0 and done True; the outcome arrays in `info` are sticky until that env is reset.
-    `info` holds bool arrays ``success``, ``crash``, ``timeout``, ``landed_off_pad`` and the int
-    array ``elapsed_steps`` (episode length so far).
+    reward 0 and done True; the outcome arrays in `info` are sticky until that env is reset
+    (`BatchedEnvBase`). `info` holds bool arrays ``success``, ``crash``, ``timeout``,
+    ``landed_off_pad`` and the int array ``elapsed_steps`` (episode length so far).
     """
 
+    outcome_keys = OUTCOME_KEYS  # exclusive by construction (GoalLunarLander.step)
+
     def __init__(self, num_envs: int, max_episode_steps: int = 1000, render_mode: str | None = None):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = int(num_envs)
-        self.spec = lander_spec(max_episode_steps)
+        super().__init__(num_envs, lander_spec(max_episode_steps))
         self.envs = [
             GoalLunarLander(render_mode=render_mode, max_episode_steps=max_episode_steps)
             for _ in range(self.num_envs)
         ]
-        n = self.num_envs
-        self._state = np.zeros((n, self.spec.state_dim), dtype=np.float32)
-        self._goal = np.zeros((n, self.spec.goal_dim), dtype=np.float32)
-        self._done = np.ones(n, dtype=bool)
-        self._started = np.zeros(n, dtype=bool)
-        self._outcome = {k: np.zeros(n, dtype=bool) for k in OUTCOME_KEYS}
-        self._elapsed = np.zeros(n, dtype=np.int64)
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        return {"observation": self._state.copy(), "goal": self._goal.copy()}
-
-    def _info(self) -> dict[str, np.ndarray]:
-        info = {k: v.copy() for k, v in self._outcome.items()}
-        info["elapsed_steps"] = self._elapsed.copy()
-        return info
-
-    @property
-    def done(self) -> np.ndarray:
-        return self._done.copy()
-
-    def reset(self, seeds: Sequence[int], indices: Sequence[int] | None = None) -> dict[str, np.ndarray]:
-        seeds, idx = reset_targets(seeds, indices, self.num_envs)
-        for i, seed in zip(idx, seeds):
+    def _reset_envs(self, env_ids: list[int], seeds: list[int]) -> None:
+        for i, seed in zip(env_ids, seeds):
             obs, _ = self.envs[i].reset(seed=seed)
-            self._state[i] = obs["observation"]
-            self._goal[i] = obs["goal"]
-            self._done[i] = False
-            self._started[i] = True
-            self._elapsed[i] = 0
-            for v in self._outcome.values():
-                v[i] = False
-        return self._obs()
+            self._set_obs(i, **obs)
 
-    def step(self, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        actions = np.asarray(actions, dtype=np.float32)
-        expected = (self.num_envs, self.spec.action_dim)
-        if actions.shape != expected:
-            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
-        if not self._started.all():
-            missing = np.flatnonzero(~self._started).tolist()
-            raise RuntimeError(f"envs {missing} were never reset; call reset() first")
-        reward = np.zeros(self.num_envs, dtype=np.float32)
-        for i in np.flatnonzero(~self._done):
-            obs, r, terminated, truncated, info = self.envs[i].step(actions[i])
-            self._state[i] = obs["observation"]
-            reward[i] = r
-            self._elapsed[i] += 1
-            if terminated or truncated:
-                self._done[i] = True
-                for k in OUTCOME_KEYS:
-                    self._outcome[k][i] = info[k]
-        return self._obs(), reward, self._done.copy(), self._info()
+    def _step_envs(self, actions: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        reward = np.zeros(active.size, dtype=np.float32)
+        terminal = {k: np.zeros(active.size, dtype=bool) for k in self._terminal_keys}
+        for j, i in enumerate(active):
+            obs, reward[j], _, _, info = self.envs[i].step(actions[i])
+            self._set_obs(i, observation=obs["observation"])
+            for k in terminal:
+                terminal[k][j] = info[k]
+        return reward, terminal
 
     def render(self, index: int = 0):
         return self.envs[index].render()

@@ -7,25 +7,8 @@ Observations (``obs_mode="state"``, control mode ``pd_ee_delta_pose``, action fl
   + box_hole_radius 1; charger: 46 = qpos 9 + qvel 9 + tcp_pose 7 + charger_pose 7
   + receptacle_pose 7 + goal_pose 7. Both already contain the goal (hole / receptacle pose), so
 * ``"goal"``: float32[B, 0] (``goal_dim == 0``).
-* ``"privileged"``: float32[B, 40], the fixed-layout simulator state read by the scripted experts
-  (`csa_lightning.experts.maniskill_scripted`), independent of ManiSkill's flattening order.
-  All poses are world-frame ``(x, y, z, qw, qx, qy, qz)`` (robot base frame == world rotation).
-
-  ======  ===========================================================================
-  index   content
-  ======  ===========================================================================
-  0:7     TCP pose (``agent.tcp.pose``, panda_hand_tcp: z = approach, y = finger axis)
-  7       gripper opening (sum of the two finger joints, 0 .. 0.08 m)
-  8:15    object pose: peg centre / charger (frame at the plug's front face)
-  15:22   object goal pose: peg-centre pose with the head at the hole centre
-          (``env.goal_pose``) / charger goal pose (``env.goal_pose``)
-  22:29   hole pose: ``box_hole_pose`` (x = insertion axis) / receptacle pose
-  29:32   object half size: peg (half length, radius, radius) / charger base half size
-  32      clearance: peg hole radius / charger single-side clearance (5e-4)
-  33      is_grasped (ManiSkill ``agent.is_grasping(obj)``: both fingers in contact), 0 / 1
-  34:37   TCP linear velocity (world, m/s)
-  37:40   TCP angular velocity (world, rad/s)
-  ======  ===========================================================================
+* ``"privileged"``: float32[B, 40], the fixed-layout simulator state read by the scripted experts;
+  the layout is defined (and documented) once, in `csa_lightning.envs.maniskill_privileged`.
 
 Episode outcome (checked after every step, in this order; sticky until the env is reset):
 
@@ -61,9 +44,12 @@ Backends:
   "Cannot set the sim backend to 'cpu' and have multiple environments"), so the batch is a list
   of single ManiSkill envs stepped in a loop (one process; parallelise across processes in the
   collector). Each env reset from seed ``s`` gives the same episode as ``gym.make(...).reset(seed=s)``,
-  whatever ran before: the peg task rebuilds its scene with a new peg / hole size on every reset
-  (~0.1 s), and the charger is rebuilt too (``reconfigure_on_reset``, ~0.25 s instead of ~3 ms),
-  because a plain reset keeps PhysX's contact caches and a replayed seed then diverges.
+  whatever ran before: the peg task rebuilds its scene with a new peg / hole size on every reset,
+  and the charger is rebuilt too (``reconfigure_on_reset``), because a plain reset keeps PhysX's
+  contact caches and a replayed seed then diverges. A rebuild costs ~20 ms: ManiSkill's own
+  full ``gc.collect()`` inside it (~0.15 s with torch loaded, to release GPU memory) is skipped on
+  the CPU backend, and the dead scenes are collected once every ``gc_every_rebuilds`` rebuilds
+  instead (0: keep ManiSkill's collection in every rebuild).
 * ``physx_cuda``: one ManiSkill env with ``num_envs`` parallel sub-scenes, batched torch ops only.
   Done envs keep being simulated (with a zero action) but report their frozen final observation.
   GPU caveats (ManiSkill behaviour): with ``num_envs > 1`` the peg geometry is sampled once at
@@ -78,13 +64,24 @@ the fallback is active (and by default).
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import gc
+from contextlib import contextmanager, nullcontext
+from typing import Any, Iterator
 
 import numpy as np
 import torch
 
-from csa_lightning.envs.base import EnvSpec, reset_targets
+from csa_lightning.envs.base import BatchedEnvBase, EnvSpec
 from csa_lightning.envs.headless import ensure_render_fallback
+from csa_lightning.envs.maniskill_privileged import (
+    PRIV_GOAL,
+    PRIV_GRASPED,
+    PRIV_OBJ,
+    PRIV_TCP,
+    PRIVILEGED_DIM,
+    ROBOT_BASE_XY,
+    pack_privileged,
+)
 
 TASKS: dict[str, str] = {"peg": "PegInsertionSide-v1", "charger": "PlugCharger-v1"}
 STATE_DIMS: dict[str, int] = {"peg": 43, "charger": 46}
@@ -92,22 +89,8 @@ DEFAULT_MAX_EPISODE_STEPS: dict[str, int] = {"peg": 200, "charger": 300}
 CHARGER_SUCCESS_ANGLE = 0.2  # rad; PlugCharger-v1.evaluate(): dist <= 5e-3 and angle <= 0.2
 REWARD_MODES = ("sparse", "dense", "normalized_dense")
 ACTION_DIM = 7
-PRIVILEGED_DIM = 40
 OUTCOME_KEYS = ("success", "crash", "timeout")
 
-# privileged layout (see the module docstring)
-PRIV_TCP = slice(0, 7)
-PRIV_GRIPPER = 7
-PRIV_OBJ = slice(8, 15)
-PRIV_GOAL = slice(15, 22)
-PRIV_HOLE = slice(22, 29)
-PRIV_SIZE = slice(29, 32)
-PRIV_CLEARANCE = 32
-PRIV_GRASPED = 33
-PRIV_TCP_LINVEL = slice(34, 37)
-PRIV_TCP_ANGVEL = slice(37, 40)
-
-ROBOT_BASE_XY = (-0.615, 0.0)
 CRASH_MIN_Z = -0.05
 CRASH_MAX_XY_DIST = 0.95
 
@@ -138,34 +121,39 @@ def maniskill_spec(task: str, max_episode_steps: int | None = None, **_: Any) ->
 
 
 def privileged_state(uenv: Any, task: str) -> torch.Tensor:
-    """float32[n, 40] privileged state of a (batched) unwrapped ManiSkill env; see the docstring."""
-    short = task_name(task)
+    """float32[n, 40] privileged state of a (batched) unwrapped ManiSkill env; the layout is
+    `csa_lightning.envs.maniskill_privileged`.
+
+    Everything is read on every call, the goal and hole poses too: the peg's box is kinematic, but
+    its pose read back from PhysX changes in the last bits from step to step, and caching it
+    changed the expert's trajectories."""
     agent = uenv.agent
     tcp = agent.tcp.pose.raw_pose
     qpos = agent.robot.get_qpos()
-    n = tcp.shape[0]
-    dev = tcp.device
-    width = (qpos[:, -2] + qpos[:, -1]).reshape(n, 1)
-    if short == "peg":
+    n, dev = tcp.shape[0], tcp.device
+    if task_name(task) == "peg":
         obj = uenv.peg
-        obj_pose = obj.pose.raw_pose
-        goal = uenv.goal_pose.raw_pose
         hole = uenv.box_hole_pose.raw_pose
         size = uenv.peg_half_sizes.to(dev).reshape(n, 3)
         clearance = uenv.box_hole_radii.to(dev).reshape(n, 1)
     else:
         obj = uenv.charger
-        obj_pose = obj.pose.raw_pose
-        goal = uenv.goal_pose.raw_pose
         hole = uenv.receptacle.pose.raw_pose
         size = torch.as_tensor(uenv._base_size, dtype=torch.float32, device=dev).expand(n, 3)
         clearance = torch.full((n, 1), float(uenv._clearance), device=dev)
-    grasped = agent.is_grasping(obj).reshape(n, 1).float()
-    linvel = agent.tcp.linear_velocity.reshape(n, 3)
-    angvel = agent.tcp.angular_velocity.reshape(n, 3)
-    parts = [tcp, width, obj_pose, goal.expand(n, 7), hole.expand(n, 7), size, clearance, grasped, linvel, angvel]
-    return torch.cat([p.float().reshape(n, -1) for p in parts], dim=1)
-
+    fields = {
+        "tcp_pose": tcp,
+        "gripper_opening": qpos[:, -2] + qpos[:, -1],
+        "object_pose": obj.pose.raw_pose,
+        "object_goal_pose": uenv.goal_pose.raw_pose.expand(n, 7),
+        "hole_pose": hole.expand(n, 7),
+        "object_half_size": size,
+        "clearance": clearance,
+        "is_grasped": agent.is_grasping(obj),
+        "tcp_linear_velocity": agent.tcp.linear_velocity,
+        "tcp_angular_velocity": agent.tcp.angular_velocity,
+    }
+    return pack_privileged(fields, n)
 
 CHARGER_DENSE_MAX = 5.0
 
@@ -198,12 +186,41 @@ def _to_numpy(x: Any) -> np.ndarray:
     return np.asarray(x)
 
 
-class ManiSkillBatchedEnv:
+class _NoCollect:
+    """Stands in for the `gc` module inside ManiSkill's scene teardown (`BaseEnv._clear`)."""
+
+    @staticmethod
+    def collect(generation: int = 2) -> int:  # noqa: ARG004
+        return 0
+
+
+@contextmanager
+def _skip_maniskill_gc() -> Iterator[None]:
+    """Run a ManiSkill reset without the full `gc.collect()` its `_clear()` makes on every rebuild.
+
+    That collection exists to release GPU memory; on the CPU backend, with torch imported, it is
+    ~0.15 s of a ~0.17 s rebuild. The old scene (a reference cycle) then waits for the caller's
+    next collection. ManiSkill versions that no longer call ``gc`` there are left alone."""
+    import mani_skill.envs.sapien_env as sapien_env
+
+    if getattr(sapien_env, "gc", None) is not gc:
+        yield
+        return
+    sapien_env.gc = _NoCollect
+    try:
+        yield
+    finally:
+        sapien_env.gc = gc
+
+
+class ManiSkillBatchedEnv(BatchedEnvBase):
     """`BatchedEnv` over a ManiSkill 3 task; see the module docstring for obs, outcome, backends.
 
     `info` holds the bool arrays ``success``, ``crash``, ``timeout`` (sticky once done) and the
     int array ``elapsed_steps``. `step()` also returns ``obs["privileged"]`` for the experts.
     """
+
+    outcome_keys = OUTCOME_KEYS  # success before crash
 
     def __init__(
         self,
@@ -217,19 +234,19 @@ class ManiSkillBatchedEnv:
         render_backend: str | None = None,
         success_tolerance: float | None = None,
         reconfigure_on_reset: bool | None = None,
+        gc_every_rebuilds: int = 64,
         **make_kwargs: Any,
     ):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
+        if gc_every_rebuilds < 0:
+            raise ValueError(f"gc_every_rebuilds must be >= 0, got {gc_every_rebuilds}")
         self.reward_mode = reward_mode
         self.task = task_name(task)
         self.success_tolerance: float | None = None
         self.set_success_tolerance(success_tolerance)
         self.env_id = TASKS[self.task]
-        self.num_envs = int(num_envs)
-        self.spec = maniskill_spec(self.task, max_episode_steps)
+        super().__init__(num_envs, maniskill_spec(self.task, max_episode_steps), {"privileged": PRIVILEGED_DIM})
         self.max_episode_steps = self.spec.max_episode_steps
         self.sim_backend = sim_backend
         self.headless = ensure_render_fallback()
@@ -241,11 +258,13 @@ class ManiSkillBatchedEnv:
         self._gpu = sim_backend not in ("physx_cpu", "cpu")
         # A plain CPU reset keeps PhysX's contact / warm-start caches from the previous episode, so
         # replaying a seed with the same actions diverged (0.43 max obs difference after 80 charger
-        # steps); rebuilding the scene makes a seed fix the episode (~0.25 s per charger reset). The
-        # peg task already rebuilds its scene on every reset (new peg / hole sizes).
+        # steps); rebuilding the scene makes a seed fix the episode. The peg task already rebuilds
+        # its scene on every reset (new peg / hole sizes).
         if reconfigure_on_reset is None:
             reconfigure_on_reset = not self._gpu and self.task == "charger"
         self._reset_options = {"reconfigure": True} if reconfigure_on_reset else None
+        self.gc_every_rebuilds = int(gc_every_rebuilds)
+        self._rebuilds_since_gc = 0
         kwargs = dict(
             obs_mode="state",
             control_mode=control_mode,
@@ -268,33 +287,9 @@ class ManiSkillBatchedEnv:
             self.envs = [gym.make(self.env_id, **kwargs) for _ in range(self.num_envs)]
             self.device = torch.device("cpu")
         self._uenvs = [e.unwrapped for e in self.envs]
-        n = self.num_envs
-        self._state = np.zeros((n, self.spec.state_dim), dtype=np.float32)
-        self._goal = np.zeros((n, 0), dtype=np.float32)
-        self._priv = np.zeros((n, PRIVILEGED_DIM), dtype=np.float32)
-        self._done = np.ones(n, dtype=bool)
-        self._started = np.zeros(n, dtype=bool)
-        self._outcome = {k: np.zeros(n, dtype=bool) for k in OUTCOME_KEYS}
-        self._elapsed = np.zeros(n, dtype=np.int64)
-        self._seeds = np.zeros(n, dtype=np.int64)
+        self._seeds = np.zeros(self.num_envs, dtype=np.int64)
 
     # ------------------------------------------------------------------ helpers
-    def _obs(self) -> dict[str, np.ndarray]:
-        return {
-            "observation": self._state.copy(),
-            "goal": self._goal.copy(),
-            "privileged": self._priv.copy(),
-        }
-
-    def _info(self) -> dict[str, np.ndarray]:
-        info = {k: v.copy() for k, v in self._outcome.items()}
-        info["elapsed_steps"] = self._elapsed.copy()
-        return info
-
-    @property
-    def done(self) -> np.ndarray:
-        return self._done.copy()
-
     @property
     def unwrapped_envs(self) -> list[Any]:
         """The unwrapped ManiSkill env(s): one per env on CPU, a single batched one on GPU."""
@@ -328,113 +323,72 @@ class ManiSkillBatchedEnv:
             r = r / CHARGER_DENSE_MAX
         return r.numpy().astype(np.float32)
 
-    # ------------------------------------------------------------------ API
-    def reset(self, seeds: Sequence[int], indices: Sequence[int] | None = None) -> dict[str, np.ndarray]:
-        seeds, idx = reset_targets(seeds, indices, self.num_envs)
-        if not idx:
-            return self._obs()
-        for i, s in zip(idx, seeds):
-            self._seeds[i] = s
+    def _privileged(self, k: int) -> torch.Tensor:
+        return privileged_state(self._uenvs[k], self.task)
+
+    def _collect_dead_scenes(self, rebuilds: int) -> None:
+        """A full collection once every `gc_every_rebuilds` rebuilds (ManiSkill's was skipped)."""
+        self._rebuilds_since_gc += rebuilds
+        if self._rebuilds_since_gc >= self.gc_every_rebuilds:
+            gc.collect()
+            self._rebuilds_since_gc = 0
+
+    # ------------------------------------------------------------------ BatchedEnvBase
+    def _reset_envs(self, env_ids: list[int], seeds: list[int]) -> None:
+        self._seeds[env_ids] = seeds
         if self._gpu:
             uenv = self._uenvs[0]
             options: dict[str, Any] = {}
-            if len(idx) != self.num_envs:
-                options["env_idx"] = torch.as_tensor(idx, dtype=torch.long, device=self.device)
+            if len(env_ids) != self.num_envs:
+                options["env_idx"] = torch.as_tensor(env_ids, dtype=torch.long, device=self.device)
             obs, _ = uenv.reset(seed=self._seeds.tolist(), options=options)
-            priv = _to_numpy(privileged_state(uenv, self.task))
-            obs = _to_numpy(obs)
-            self._state[idx] = obs[idx]
-            self._priv[idx] = priv[idx]
-        else:
-            for i, s in zip(idx, seeds):
+            priv = _to_numpy(self._privileged(0))
+            self._set_obs(env_ids, observation=_to_numpy(obs)[env_ids], privileged=priv[env_ids])
+            return
+        rebuilds = 0
+        with _skip_maniskill_gc() if self.gc_every_rebuilds else nullcontext():
+            for i, seed in zip(env_ids, seeds):
                 uenv = self._uenvs[i]
-                obs, _ = uenv.reset(seed=s, options=self._reset_options)
-                self._state[i] = _to_numpy(obs).reshape(-1)
-                self._priv[i] = _to_numpy(privileged_state(uenv, self.task)).reshape(-1)
-        self._done[idx] = False
-        self._started[idx] = True
-        self._elapsed[idx] = 0
-        for v in self._outcome.values():
-            v[idx] = False
-        return self._obs()
+                obs, info = uenv.reset(seed=seed, options=self._reset_options)
+                rebuilds += bool(info.get("reconfigure", False))
+                priv = _to_numpy(self._privileged(i)).reshape(-1)
+                self._set_obs(i, observation=_to_numpy(obs).reshape(-1), privileged=priv)
+        if self.gc_every_rebuilds:
+            self._collect_dead_scenes(rebuilds)
 
-    def step(self, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        if isinstance(actions, torch.Tensor):
-            actions = actions.detach().cpu().numpy()
-        actions = np.asarray(actions, dtype=np.float32)
-        expected = (self.num_envs, self.spec.action_dim)
-        if actions.shape != expected:
-            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
-        if not self._started.all():
-            missing = np.flatnonzero(~self._started).tolist()
-            raise RuntimeError(f"envs {missing} were never reset; call reset() first")
+    def _step_envs(self, actions: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         actions = np.clip(np.nan_to_num(actions), -1.0, 1.0)
-        reward = np.zeros(self.num_envs, dtype=np.float32)
-        active = np.flatnonzero(~self._done)
-        if active.size == 0:
-            return self._obs(), reward, self._done.copy(), self._info()
         if self._gpu:
             uenv = self._uenvs[0]
             act = torch.as_tensor(actions, device=self.device)
             act[torch.as_tensor(self._done, device=self.device)] = 0.0
             obs, env_reward, _, _, info = uenv.step(act)
-            priv_t = privileged_state(uenv, self.task)
+            priv_t = self._privileged(0)
             success = self._success(info)
+            reward = np.zeros(self.num_envs, dtype=np.float32)
             if self.reward_mode != "sparse":
-                reward[active] = self._dense_reward(env_reward, priv_t, success)[active]
+                reward = self._dense_reward(env_reward, priv_t, success)
             crash = _to_numpy(crashed(priv_t)).reshape(-1)
-            obs = _to_numpy(obs)
-            priv = _to_numpy(priv_t)
-            self._state[active] = obs[active]
-            self._priv[active] = priv[active]
-            self._apply_outcome(active, success[active], crash[active], reward)
+            self._set_obs(active, observation=_to_numpy(obs)[active], privileged=_to_numpy(priv_t)[active])
+            success, crash, reward = success[active], crash[active], reward[active]
         else:
-            succ = np.zeros(active.size, dtype=bool)
+            success = np.zeros(active.size, dtype=bool)
             crash = np.zeros(active.size, dtype=bool)
+            reward = np.zeros(active.size, dtype=np.float32)
             for j, i in enumerate(active):
-                uenv = self._uenvs[i]
-                obs, env_reward, _, _, info = uenv.step(actions[i : i + 1])
-                priv_t = privileged_state(uenv, self.task)
-                self._state[i] = _to_numpy(obs).reshape(-1)
-                self._priv[i] = _to_numpy(priv_t).reshape(-1)
-                succ[j] = bool(self._success(info)[0])
+                obs, env_reward, _, _, info = self._uenvs[i].step(actions[i : i + 1])
+                priv_t = self._privileged(i)
+                self._set_obs(i, observation=_to_numpy(obs).reshape(-1), privileged=_to_numpy(priv_t).reshape(-1))
+                success[j] = bool(self._success(info)[0])
                 if self.reward_mode != "sparse":
-                    reward[i] = float(self._dense_reward(env_reward, priv_t, succ[j : j + 1])[0])
+                    reward[j] = float(self._dense_reward(env_reward, priv_t, success[j : j + 1])[0])
                 crash[j] = bool(crashed(priv_t)[0])
-            self._apply_outcome(active, succ, crash, reward)
-        return self._obs(), reward, self._done.copy(), self._info()
-
-    def _apply_outcome(self, active: np.ndarray, success: np.ndarray, crash: np.ndarray, reward: np.ndarray) -> None:
-        self._elapsed[active] += 1
-        crash = crash & ~success
-        timeout = (self._elapsed[active] >= self.max_episode_steps) & ~success & ~crash
-        self._outcome["success"][active] = success
-        self._outcome["crash"][active] = crash
-        self._outcome["timeout"][active] = timeout
         if self.reward_mode == "sparse":
-            reward[active] = success.astype(np.float32)
-        self._done[active] = success | crash | timeout
+            reward = success.astype(np.float32)
+        return reward, {"success": success, "crash": crash}
 
     def close(self) -> None:
         for env in self.envs:
             env.close()
         self.envs = []
         self._uenvs = []
-
-
-def make_peg_env(num_envs: int, **kwargs: Any) -> ManiSkillBatchedEnv:
-    """Registry factory for "peg" (PegInsertionSide-v1)."""
-    return ManiSkillBatchedEnv("peg", num_envs, **kwargs)
-
-
-def make_charger_env(num_envs: int, **kwargs: Any) -> ManiSkillBatchedEnv:
-    """Registry factory for "charger" (PlugCharger-v1)."""
-    return ManiSkillBatchedEnv("charger", num_envs, **kwargs)
-
-
-def peg_spec(max_episode_steps: int | None = None, **_: Any) -> EnvSpec:
-    return maniskill_spec("peg", max_episode_steps)
-
-
-def charger_spec(max_episode_steps: int | None = None, **_: Any) -> EnvSpec:
-    return maniskill_spec("charger", max_episode_steps)
