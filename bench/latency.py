@@ -6,13 +6,13 @@
 
 Latency does not depend on the weights, so without checkpoints the models are built in-process at
 the sizes used here (denoiser / forward model 256 wide x 3 layers, DDPM 128 x 3 with K = 50) and the
-lander's dims (state 8, action 2). Copilots: csa and csa-joint (one student call at alpha), the EDM
+lander's dims (state 8, action 2). Copilots: csa and csa-dagger (one student call at alpha), the EDM
 teacher (Heun from sigma(alpha) over an 18-level Karras grid), and DDPM at the paper's NFE for the
 lander (Table 1: k = 24 of K = 50, i.e. alpha = 24 / 49). Inputs are numpy arrays, as in a rollout.
 
-CSA runs as deployed (`CSACopilot.from_checkpoint(..., frozen=True)`): one traced, frozen
-TorchScript graph per alpha. `diagnostics` splits its time into the network alone, the
-preconditioned student, `_act` and the eager (untraced) path, for comparison.
+CSA runs as deployed (`CSACopilot.from_checkpoint(..., scripted=True)`): one traced, frozen
+TorchScript graph with sigma as an input, serving every alpha. `diagnostics` splits its time into
+the network alone, the preconditioned student, `_act` and the eager (untraced) path, for comparison.
 """
 
 from __future__ import annotations
@@ -69,17 +69,17 @@ def build_copilots(args) -> tuple[dict[str, tuple[Copilot, float]], dict[str, st
     copilots: dict[str, tuple[Copilot, float]] = {}
     dev = args.device
     if args.student:
-        csa = CSACopilot.from_checkpoint(args.student, joint=False, device=dev)
+        csa = CSACopilot.from_checkpoint(args.student, dagger=False, device=dev)
         source["csa"] = args.student
     else:
-        csa = CSACopilot(student, Normalizer(STATE_DIM, ACTION_DIM), d["sigma_min"], d["sigma_max"], d["rho"], forward, False, dev, frozen=True)
+        csa = CSACopilot(student, Normalizer(STATE_DIM, ACTION_DIM), d["sigma_min"], d["sigma_max"], d["rho"], forward, False, dev, scripted=True)
         source["csa"] = "random init"
     copilots["csa"] = (csa, args.alpha)
     if csa.forward_model is not None:
-        copilots["csa-joint"] = (csa.with_joint(True), args.alpha)
-        source["csa-joint"] = source["csa"]
+        copilots["csa-dagger"] = (csa.with_dagger(True), args.alpha)
+        source["csa-dagger"] = source["csa"]
     if args.teacher:
-        tc = TeacherCopilot.from_checkpoint(args.teacher, forward_path=args.forward, joint=False, steps=args.teacher_steps, device=dev)
+        tc = TeacherCopilot.from_checkpoint(args.teacher, forward_path=args.forward, dagger=False, steps=args.teacher_steps, device=dev)
         source["edm-teacher"] = args.teacher
     else:
         tc = TeacherCopilot(teacher, Normalizer(STATE_DIM, ACTION_DIM), d["sigma_min"], d["sigma_max"], d["rho"], args.teacher_steps, forward, False, dev)
@@ -127,11 +127,11 @@ def inputs(batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--student", help="ConsistencyStudent checkpoint (csa; csa-joint if it has a forward model)")
+    p.add_argument("--student", help="ConsistencyStudent checkpoint (csa; csa-dagger if it has a forward model)")
     p.add_argument("--teacher", help="EDMTeacher checkpoint (edm-teacher)")
-    p.add_argument("--forward", help="ForwardModel checkpoint (for the teacher's joint variant; unused for timing)")
+    p.add_argument("--forward", help="ForwardModel checkpoint (for the teacher's dagger variant; unused for timing)")
     p.add_argument("--ddpm", help="DDPMBaseline checkpoint")
-    p.add_argument("--alpha", type=float, default=CSA_ALPHA, help="alpha for csa / csa-joint / edm-teacher (default 20/29, public CSA code)")
+    p.add_argument("--alpha", type=float, default=CSA_ALPHA, help="alpha for csa / csa-dagger / edm-teacher (default 20/29, public CSA code)")
     p.add_argument("--ddpm-k", type=int, default=PAPER_DDPM_K, help="DDPM reverse steps (paper Table 1, lander: 24)")
     p.add_argument("--teacher-steps", type=int, default=DEFAULT_STEPS, help="Karras levels of the teacher's Heun grid")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 256])
@@ -181,14 +181,14 @@ def main() -> None:
         sigma = torch.full((1,), csa.sigma(alpha))
         diag: dict[str, Any] = {}
         with torch.no_grad():
-            cond1, x = n.normalize_state(s), n.normalize_action(a)
+            state, x = n.normalize_state(s), n.normalize_action(a)
             c_noise = edm.noise_conditioning(sigma)
             _, _, c_in = edm.consistency_scalings(sigma[:, None], csa.sigma_min, edm.SIGMA_DATA)
-            diag["csa_net_F_only"] = time_calls(lambda: csa.student.net(c_in * x, c_noise, cond1, None), args.repeats, args.warmup, sync, args.budget)
-            diag["csa_preconditioned_student"] = time_calls(lambda: csa.student(x, sigma, cond1, None), args.repeats, args.warmup, sync, args.budget)
+            diag["csa_net_F_only"] = time_calls(lambda: csa.student.net(c_in * x, c_noise, state, None), args.repeats, args.warmup, sync, args.budget)
+            diag["csa_preconditioned_student"] = time_calls(lambda: csa.student(x, sigma, state, None), args.repeats, args.warmup, sync, args.budget)
             diag["csa__act_torch_inputs"] = time_calls(lambda: csa._act(s, a, alpha), args.repeats, args.warmup, sync, args.budget)
         diag["csa_act_numpy_inputs"] = c["csa"]["batch_1"] if "batch_1" in c["csa"] else None
-        diag["csa_eager_act_numpy_inputs"] = time_calls(lambda: CSACopilot._eager(csa, s, a, csa.sigma(alpha)), args.repeats, args.warmup, sync, args.budget)
+        diag["csa_eager_act_numpy_inputs"] = time_calls(lambda: CSACopilot._eager(csa, s, a, sigma), args.repeats, args.warmup, sync, args.budget)
         out["diagnostics"] = diag
     print(json.dumps(out, indent=2))
 

@@ -38,15 +38,15 @@ def test_act_numpy_and_torch_single_and_batch(ckpts):
 
 
 def test_alpha_zero_is_identity_and_output_is_within_bounds(ckpts):
-    for joint in (False, True):
-        copilot = CSACopilot.from_checkpoint(ckpts["student"], joint=joint)
+    for dagger in (False, True):
+        copilot = CSACopilot.from_checkpoint(ckpts["student"], dagger=dagger)
         a = torch.tensor([[0.3, -0.9], [5.0, -5.0]])
         s = torch.randn(2, 4)
         assert torch.equal(copilot.act(s, a, 0.0), a)
         out = copilot.act(s, a, 1.0)
         low, high = copilot.normalizer.action_low, copilot.normalizer.action_high
         assert torch.all(out >= low) and torch.all(out <= high)
-        assert copilot.nfe(0.7) == 1 and copilot.extra_calls(0.7) == int(joint)
+        assert copilot.nfe(0.7) == 1 and copilot.extra_calls(0.7) == int(dagger)
 
 
 def test_bad_inputs_raise_clear_errors(ckpts):

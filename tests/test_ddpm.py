@@ -153,16 +153,16 @@ def test_teacher_copilot_nfe_equals_denoiser_calls():
     d = {"state_dim": S, "action_dim": A, "hidden_dim": 16, "num_layers": 2, "sigma_min": edm.SIGMA_MIN, "sigma_max": edm.SIGMA_MAX, "sigma_data": edm.SIGMA_DATA, "rho": edm.RHO}
     forward = build_forward_predictor({"state_dim": S, "action_dim": A, "hidden_dim": 16, "num_layers": 2})
     s, a = np.random.randn(3, S).astype(np.float32), np.random.uniform(-1, 1, (3, A)).astype(np.float32)
-    for joint in (False, True):
-        copilot = TeacherCopilot(build_denoiser(d, boundary_condition=False), Normalizer(S, A), edm.SIGMA_MIN, edm.SIGMA_MAX, edm.RHO, steps=18, forward_model=forward, joint=joint)
+    for dagger in (False, True):
+        copilot = TeacherCopilot(build_denoiser(d, boundary_condition=False), Normalizer(S, A), edm.SIGMA_MIN, edm.SIGMA_MAX, edm.RHO, steps=18, forward_model=forward, dagger=dagger)
         calls, fwd_calls = count_calls(copilot.denoiser), count_calls(copilot.forward_model)
         for alpha in (0.0, 0.05, 0.3, 20 / 29, 1.0):
             calls.clear()
             fwd_calls.clear()
             out = copilot.act(s, a, alpha)
             assert out.shape == a.shape and np.isfinite(out).all()
-            assert len(calls) == copilot.nfe(alpha), (joint, alpha)
-            assert len(fwd_calls) == copilot.extra_calls(alpha) == int(joint and alpha > 0)
+            assert len(calls) == copilot.nfe(alpha), (dagger, alpha)
+            assert len(fwd_calls) == copilot.extra_calls(alpha) == int(dagger and alpha > 0)
             sig = copilot.sigmas(alpha) if alpha > 0 else None
             if sig is not None:
                 assert sig[0] == pytest.approx(edm.alpha_to_sigma(alpha)) and sig[-1] == 0.0

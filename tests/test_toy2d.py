@@ -72,7 +72,7 @@ def test_teacher_approaches_the_closed_form_optimum(trained, sigma):
 
 def test_student_maps_perturbed_point_to_nearest_point_in_one_step(trained):
     _, student = trained
-    copilot = student.as_copilot(joint=False)
+    copilot = student.as_copilot(dagger=False)
     g = torch.Generator().manual_seed(2)
     target = POINTS[torch.arange(30) % 3]
     user = target + 0.15 * torch.randn(30, 2, generator=g)

@@ -13,7 +13,7 @@ model:
     sigma_sampling: lognormal  # public code (P_mean -1.2, P_std 1.6); the paper's text: uniform grid index
     p_mean: -1.2
     p_std: 1.6
-    cond_mixture_gamma: 0.5    # paper eq. 3; public code 0.5
+    state_only_weight: 0.5     # paper eq. 3 gamma (weight of the state-only loss); public code 0.5
     lr: 3.0e-4                 # public code: RAdam 3e-4
     cosine_schedule: true
 data:

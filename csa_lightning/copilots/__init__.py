@@ -1,8 +1,64 @@
-"""Copilots behind one interface: `act(state, user_action, alpha)`."""
+"""Copilots behind one interface: `act(state, user_action, alpha)`.
 
-from csa_lightning.copilots.base import Copilot, NoCopilot
-from csa_lightning.copilots.csa import CSACopilot
-from csa_lightning.copilots.ddpm import DDPMCopilot
-from csa_lightning.copilots.teacher import TeacherCopilot
+The copilot names that configs, the CLI, result tables and log keys use are defined here, once:
+`COPILOT_NAMES` is the canonical list and `canonical_copilot_name` maps the deprecated 0.1 names
+(`COPILOT_ALIASES`, kept for one release) onto it. "-dagger" is the paper's CSA-dagger variant: the
+intent condition comes from the forward model Phi(s, a_user).
 
-__all__ = ["CSACopilot", "Copilot", "DDPMCopilot", "NoCopilot", "TeacherCopilot"]
+The classes are imported lazily, so reading the names does not import torch / Lightning models.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+NONE = "none"
+CSA = "csa"
+CSA_DAGGER = "csa-dagger"
+EDM_TEACHER = "edm-teacher"
+EDM_TEACHER_DAGGER = "edm-teacher-dagger"
+DDPM = "ddpm"
+
+COPILOT_NAMES: tuple[str, ...] = (NONE, CSA, CSA_DAGGER, EDM_TEACHER, EDM_TEACHER_DAGGER, DDPM)
+COPILOT_ALIASES: dict[str, str] = {"csa-joint": CSA_DAGGER, "edm-teacher-joint": EDM_TEACHER_DAGGER}  # 0.1 names
+
+
+def canonical_copilot_name(name: str) -> str:
+    """The canonical name of a copilot; a deprecated alias warns (DeprecationWarning), anything else raises."""
+    if name in COPILOT_NAMES:
+        return name
+    if name in COPILOT_ALIASES:
+        new = COPILOT_ALIASES[name]
+        warnings.warn(f"copilot name {name!r} is deprecated and will be removed in the next release: use {new!r}", DeprecationWarning, stacklevel=2)
+        return new
+    raise ValueError(f"unknown copilot {name!r}; known: {list(COPILOT_NAMES)} (deprecated aliases: {COPILOT_ALIASES})")
+
+
+_CLASSES = {
+    "Copilot": "csa_lightning.copilots.base",
+    "NoCopilot": "csa_lightning.copilots.base",
+    "CSACopilot": "csa_lightning.copilots.csa",
+    "DDPMCopilot": "csa_lightning.copilots.ddpm",
+    "TeacherCopilot": "csa_lightning.copilots.teacher",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _CLASSES:
+        import importlib
+
+        return getattr(importlib.import_module(_CLASSES[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = [
+    "COPILOT_ALIASES",
+    "COPILOT_NAMES",
+    "CSACopilot",
+    "Copilot",
+    "DDPMCopilot",
+    "NoCopilot",
+    "TeacherCopilot",
+    "canonical_copilot_name",
+]

@@ -14,7 +14,7 @@ from csa_lightning.nets import Normalizer
 
 
 class DDPMCopilot(Copilot):
-    """Partial diffusion of [s, a_u] with forward ratio gamma = alpha.
+    """Partial diffusion of [s, a_u] with forward ratio = alpha (the predecessor's gamma).
 
     k = int((K - 1) * alpha) (`ddpm.forward_steps`; the paper's lander setting k = 24 of K = 50 is
     alpha = 0.49 or 0.5); NFE = k. The state part is reset to the true state after every step.

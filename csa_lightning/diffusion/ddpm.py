@@ -15,7 +15,8 @@ Index convention (levels, not array positions)
 * One reverse step goes from level k to level k - 1 (ancestral sampling, fixed variance beta_k,
   fresh noise at every step including the last, as the predecessor's ``p_sample``).
 
-Partial diffusion with forward ratio gamma: ``k = forward_steps(gamma, K) = int((K - 1) gamma)``;
+Partial diffusion with forward ratio r (the predecessor's gamma, ``Args.fwd_diff_ratio``; the copilots'
+alpha): ``k = forward_steps(r, K) = int((K - 1) r)``;
 noise [s, a_u] to level k, reset the state part, run k reverse steps resetting the state part after
 every one; NFE = k. The predecessor noised with its 0-based ``alphas_prod[k]`` (our level k + 1) and
 then ran k reverse steps from its step k - 1 (our level k), i.e. its start was one beta further
@@ -99,14 +100,14 @@ def alphas_cumprod(schedule: DDPMSchedule) -> Tensor:
     return schedule.alphas_cumprod
 
 
-def forward_steps(gamma: float, num_steps: int = NUM_STEPS) -> int:
-    """Predecessor's forward ratio -> level: ``int((K - 1) * gamma)`` (gamma 0.4, K 50 -> 19).
+def forward_steps(forward_ratio: float, num_steps: int = NUM_STEPS) -> int:
+    """Predecessor's forward ratio (its gamma) -> level: ``int((K - 1) * forward_ratio)`` (0.4, K 50 -> 19).
 
     A 1e-9 guard keeps exact ratios such as 24 / 49 from rounding down to 23.
     """
-    if not 0.0 <= gamma <= 1.0:
-        raise ValueError(f"forward ratio gamma must be in [0, 1], got {gamma}")
-    return int((num_steps - 1) * gamma + 1e-9)
+    if not 0.0 <= forward_ratio <= 1.0:
+        raise ValueError(f"forward_ratio must be in [0, 1], got {forward_ratio}")
+    return int((num_steps - 1) * forward_ratio + 1e-9)
 
 
 def q_sample(x0: Tensor, k: int | Tensor, noise: Tensor, schedule: DDPMSchedule) -> Tensor:

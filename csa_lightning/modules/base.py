@@ -1,9 +1,11 @@
-"""What every transition-model LightningModule shares: the normaliser, the optimiser, checkpoint I/O."""
+"""What every transition-model LightningModule shares: the normaliser, the optimiser, checkpoint I/O,
+and `renamed_argument` (the one home of the deprecated-name shims of the 0.1 -> 0.2 renames)."""
 
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping
+import warnings
+from typing import Any, Mapping, TypeVar
 
 import lightning as L
 import torch
@@ -27,6 +29,18 @@ def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[st
     if kind is not None and info.get("kind") != kind:
         raise ValueError(f"{path!r} holds a {info.get('kind')!r} model, expected a {kind!r} checkpoint")
     return checkpoint
+
+
+T = TypeVar("T")
+
+
+def renamed_argument(value: T, legacy_value: T | None, legacy: str, name: str) -> T:
+    """`legacy=` is the 0.1 name of `name=`: still accepted (configs, saved hyperparameters, callers)
+    for one release, with a DeprecationWarning; it wins over `name=` when given."""
+    if legacy_value is None:
+        return value
+    warnings.warn(f"{legacy}= is deprecated and will be removed in the next release: use {name}=", DeprecationWarning, stacklevel=3)
+    return legacy_value
 
 
 def substate(state_dict: Mapping[str, Tensor], prefix: str) -> dict[str, Tensor]:

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from csa_lightning.diffusion import ddpm
-from csa_lightning.modules.base import TransitionModule, load_checkpoint, substate
+from csa_lightning.modules.base import TransitionModule, load_checkpoint, renamed_argument, substate
 from csa_lightning.nets import Normalizer
 
 
@@ -73,20 +73,22 @@ class DDPMBaseline(TransitionModule):
         lr: float = 1e-3,  # predecessor: Adam 1e-3 (batch 4096, 30k steps and grad clip 1.0 belong in the trainer config)
         weight_decay: float = 0.0,  # predecessor: plain Adam
         cosine_schedule: bool = False,  # predecessor: constant learning rate
-        val_gamma: float = 0.4,  # predecessor Args.fwd_diff_ratio: partial-diffusion check in validation
+        val_forward_ratio: float = 0.4,  # predecessor Args.fwd_diff_ratio (its gamma): partial-diffusion check in validation
+        val_gamma: float | None = None,  # deprecated 0.1 name of val_forward_ratio (old configs / checkpoints)
     ) -> None:
         super().__init__(state_dim, action_dim, normalizer_stats)
+        val_forward_ratio = renamed_argument(val_forward_ratio, val_gamma, "val_gamma", "val_forward_ratio")
         if beta_schedule not in ddpm.BETA_SCHEDULES:
             raise ValueError(f"beta_schedule must be one of {ddpm.BETA_SCHEDULES}, got {beta_schedule!r}")
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        self.save_hyperparameters()
+        self.save_hyperparameters(ignore=["val_gamma"])
         self.net = EpsilonMLP(state_dim + action_dim, num_steps, hidden_dim, num_layers)
         self.schedule = ddpm.make_schedule(num_steps, beta_min, beta_max, beta_schedule)
 
     # --- the model ----------------------------------------------------------------------------
-    def joint(self, batch: Mapping[str, Tensor]) -> Tensor:
-        """x0 = [normalised state, normalised action] from a raw batch."""
+    def state_action(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """x0 = [normalised state, normalised action] from a raw batch: the vector DDPM diffuses."""
         self.check_batch(batch)
         n = self.normalizer
         return torch.cat([n.normalize_state(batch["observation"]), n.normalize_action(batch["action"])], dim=-1)
@@ -108,7 +110,7 @@ class DDPMBaseline(TransitionModule):
         return err.mean() if self.hparams.state_loss else err[:, S:].mean()
 
     def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
-        x0 = self.joint(batch)
+        x0 = self.state_action(batch)
         loss = self.noise_loss(x0, self.sample_steps(x0.shape[0]), torch.randn_like(x0))
         bs = x0.shape[0]
         self.log("losses/ddpm", loss, batch_size=bs)
@@ -116,16 +118,17 @@ class DDPMBaseline(TransitionModule):
         return loss
 
     def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> None:
-        x0 = self.joint(batch)
+        x0 = self.state_action(batch)
         bs = x0.shape[0]
         generator = torch.Generator(device=self.device).manual_seed(batch_idx)
         noise = torch.randn(x0.shape, generator=generator, device=self.device)
         loss = self.noise_loss(x0, self.sample_steps(bs, generator), noise)
         self.log("val/loss", loss, prog_bar=True, batch_size=bs, sync_dist=True)
         if batch_idx == 0:  # does partial diffusion leave expert actions (roughly) where they are?
-            k = ddpm.forward_steps(self.hparams.val_gamma, self.hparams.num_steps)
+            ratio = self.hparams.val_forward_ratio
+            k = ddpm.forward_steps(ratio, self.hparams.num_steps)
             out = ddpm.partial_diffusion(self.net, x0, slice(0, self.state_dim), k, self.schedule, generator)
-            self.log(f"val/partial_diffusion_mse_gamma_{self.hparams.val_gamma:g}", (out - x0[:, self.state_dim:]).pow(2).mean(), batch_size=bs, sync_dist=True)
+            self.log(f"val/partial_diffusion_mse_forward_ratio_{ratio:g}", (out - x0[:, self.state_dim:]).pow(2).mean(), batch_size=bs, sync_dist=True)
 
     # --- optimisation -------------------------------------------------------------------------
     def configure_optimizers(self) -> Any:

@@ -1,6 +1,6 @@
 """Forward model s_n = Phi(s, a): gives CSA-dagger its intent condition at inference.
 
-At deployment the next state is unknown, so cond2 = direction(s, Phi(s, a_user)) (paper sec. 3.2).
+At deployment the next state is unknown, so the intent d = direction(s, Phi(s, a_user)) (paper sec. 3.2).
 What matters is therefore the direction of the predicted change, reported as a cosine.
 """
 

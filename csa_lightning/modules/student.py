@@ -15,9 +15,9 @@ from torch import Tensor
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from csa_lightning.diffusion import edm
-from csa_lightning.modules.base import TransitionModule
+from csa_lightning.modules.base import TransitionModule, renamed_argument
 from csa_lightning.modules.forward_model import ForwardModel
-from csa_lightning.modules.teacher import EDMTeacher, build_denoiser
+from csa_lightning.modules.teacher import EDMTeacher, build_denoiser, check_state_only_weight, denoiser_inputs, intent_mask
 
 if TYPE_CHECKING:
     from csa_lightning.copilots.csa import CSACopilot
@@ -29,11 +29,11 @@ class ConsistencyStudent(TransitionModule):
     def __init__(
         self,
         teacher_checkpoint: str,
-        forward_checkpoint: str | None = None,  # needed for CSA-dagger (joint=True) at inference
+        forward_checkpoint: str | None = None,  # needed for CSA-dagger (dagger=True) at inference
         num_levels: int = 40,  # Song et al. 2023 CD (ImageNet/LSUN): N = 40; public CSA code 80 (slower to propagate)
         target_ema: float = 0.95,  # Song et al. 2023 CD: mu = 0.95; public CSA code 0.999 (needs far longer training)
         loss_weighting: str = "edm",  # public code: 1/sigma^2 + 4 = EDM's lambda(sigma) with sigma_data 0.5
-        cond_mixture_gamma: float = 0.5,  # as the teacher (paper eq. 3)
+        state_only_weight: float = 0.5,  # paper eq. 3's gamma, as the teacher
         deploy_weights: str = "target",  # which weights the copilot uses: the EMA target or the online student
         lr: float = 3e-4,  # public code: RAdam 3e-4
         weight_decay: float = 0.0,
@@ -41,6 +41,7 @@ class ConsistencyStudent(TransitionModule):
         state_dim: int | None = None,  # checked against the teacher when given (linked from the data)
         action_dim: int | None = None,
         normalizer_stats: Mapping[str, Any] | None = None,  # ignored: the student uses the teacher's scaling
+        cond_mixture_gamma: float | None = None,  # deprecated 0.1 name of state_only_weight (old configs / checkpoints)
     ) -> None:
         teacher, normalizer, meta = EDMTeacher.denoiser_from_checkpoint(teacher_checkpoint)
         for name, given in (("state_dim", state_dim), ("action_dim", action_dim)):
@@ -54,7 +55,9 @@ class ConsistencyStudent(TransitionModule):
             raise ValueError(f"loss_weighting must be 'edm' or 'uniform', got {loss_weighting!r}")
         if deploy_weights not in ("target", "online"):
             raise ValueError(f"deploy_weights must be 'target' or 'online', got {deploy_weights!r}")
-        self.save_hyperparameters(ignore=["normalizer_stats"])
+        state_only_weight = renamed_argument(state_only_weight, cond_mixture_gamma, "cond_mixture_gamma", "state_only_weight")
+        check_state_only_weight(state_only_weight)
+        self.save_hyperparameters(ignore=["normalizer_stats", "cond_mixture_gamma"])
         self.denoiser_config = dict(meta["denoiser"])
         self.teacher = teacher.requires_grad_(False).eval()
         self.student = build_denoiser(self.denoiser_config, boundary_condition=True)
@@ -90,33 +93,33 @@ class ConsistencyStudent(TransitionModule):
         sd = self.denoiser_config["sigma_data"]
         return (sigma**2 + sd**2) / (sigma * sd) ** 2
 
-    def distillation_loss(self, action: Tensor, cond1: Tensor, cond2: Tensor | None, index: Tensor, noise: Tensor, mask: Tensor | None) -> Tensor:
+    def distillation_loss(self, action: Tensor, state: Tensor, intent: Tensor | None, index: Tensor, noise: Tensor, mask: Tensor | None) -> Tensor:
         """Per-sample consistency loss between adjacent grid levels n (noisier) and n + 1."""
         sigma, sigma_next = self.grid[index], self.grid[index + 1]  # grid is decreasing: next is less noisy
         x = action + edm.append_dims(sigma, action.ndim) * noise
         with torch.no_grad():
-            x_next = edm.heun_step(lambda y, s: self.teacher(y, s, cond1, cond2, mask), x, sigma, sigma_next)
-            target = self.target(x_next, sigma_next, cond1, cond2, mask)
-        prediction = self.student(x, sigma, cond1, cond2, mask)
+            x_next = edm.heun_step(lambda y, s: self.teacher(y, s, state, intent, mask), x, sigma, sigma_next)
+            target = self.target(x_next, sigma_next, state, intent, mask)
+        prediction = self.student(x, sigma, state, intent, mask)
         return self.weight(sigma) * (prediction - target).pow(2).mean(-1)
 
-    def joint_mask(self, n: int) -> Tensor:
-        """As the teacher: the first (1 - gamma) n rows see cond2 (deterministic mixture, paper eq. 3)."""
-        return torch.arange(n, device=self.device) < round((1.0 - self.hparams.cond_mixture_gamma) * n)
+    def intent_mask(self, n: int) -> Tensor:
+        """As the teacher (`modules.teacher.intent_mask`, paper eq. 3)."""
+        return intent_mask(n, self.hparams.state_only_weight, self.device)
 
     def conditions(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """(normalised action, normalised state, intent) from a raw batch."""
         self.check_batch(batch)
-        n = self.normalizer
-        return n.normalize_action(batch["action"]), n.normalize_state(batch["observation"]), n.direction(batch["observation"], batch["next_observation"])
+        return denoiser_inputs(self.normalizer, batch)
 
     def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
-        action, cond1, cond2 = self.conditions(batch)
+        action, state, intent = self.conditions(batch)
         bs = action.shape[0]
         index = torch.randint(0, self.hparams.num_levels - 1, (bs,), device=self.device)
-        mask = self.joint_mask(bs)
-        per_sample = self.distillation_loss(action, cond1, cond2, index, torch.randn_like(action), mask)
+        mask = self.intent_mask(bs)
+        per_sample = self.distillation_loss(action, state, intent, index, torch.randn_like(action), mask)
         loss = per_sample.mean()
-        logs = {"losses/distillation": loss}
+        logs = {"losses/distillation": loss}  # _joint: rows with the intent (L_joint), _cond: state only (L_cond)
         if mask.any():
             logs["losses/distillation_joint"] = per_sample[mask].mean()
         if (~mask).any():
@@ -131,28 +134,30 @@ class ConsistencyStudent(TransitionModule):
 
     def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> None:
         """One-step denoising error against the expert action, and agreement with the teacher's ODE."""
-        action, cond1, cond2 = self.conditions(batch)
+        action, state, intent = self.conditions(batch)
         bs = action.shape[0]
         generator = torch.Generator(device=self.device).manual_seed(batch_idx)
         noise = torch.randn(action.shape, generator=generator, device=self.device)
         deployed = self.deployed()
         for alpha in (0.3, 0.5, 0.7, 1.0):
             sigma = action.new_full((bs,), edm.alpha_to_sigma(alpha, self.denoiser_config["sigma_min"], self.denoiser_config["sigma_max"], self.denoiser_config["rho"]))
-            one_step = deployed(action + edm.append_dims(sigma, 2) * noise, sigma, cond1, cond2)
+            one_step = deployed(action + edm.append_dims(sigma, 2) * noise, sigma, state, intent)
             self.log(f"val/one_step_mse_alpha_{alpha:g}", (one_step - action).pow(2).mean(), batch_size=bs, sync_dist=True)
         index = torch.randint(0, self.hparams.num_levels - 1, (bs,), generator=generator, device=self.device)
-        loss = self.distillation_loss(action, cond1, cond2, index, noise, self.joint_mask(bs)).mean()
+        loss = self.distillation_loss(action, state, intent, index, noise, self.intent_mask(bs)).mean()
         self.log("val/loss", loss, prog_bar=True, batch_size=bs, sync_dist=True)
 
     def deployed(self) -> torch.nn.Module:
         return self.target.module if self.hparams.deploy_weights == "target" else self.student
 
-    def as_copilot(self, joint: bool = False) -> "CSACopilot":
-        """The copilot with the current weights (shared, not copied): what the rollout callback evaluates."""
+    def as_copilot(self, dagger: bool = False, *, joint: bool | None = None) -> "CSACopilot":
+        """The copilot with the current weights (shared, not copied, so eager: `scripted=False`): what the
+        rollout callback evaluates. dagger=True is CSA-dagger (`joint=` is its deprecated 0.1 name)."""
         from csa_lightning.copilots.csa import CSACopilot
 
+        dagger = renamed_argument(dagger, joint, "joint", "dagger")
         d = self.denoiser_config
-        return CSACopilot(self.deployed(), self.normalizer, d["sigma_min"], d["sigma_max"], d["rho"], self.forward_model, joint, self.device)
+        return CSACopilot(self.deployed(), self.normalizer, d["sigma_min"], d["sigma_max"], d["rho"], self.forward_model, dagger, self.device)
 
     def csa_metadata(self) -> dict[str, Any]:
         meta = super().csa_metadata()

@@ -1,8 +1,10 @@
 """The EDM teacher: a conditional denoiser of expert actions given the state (and intent).
 
-D(a^t; sigma, s, d) with d = (s_n - s)/||s_n - s|| optional (paper sec. 3.1). Trained on the
-mixture L = (1 - gamma) L_joint + gamma L_cond (public code: a deterministic mixture, gamma 0.5)
-with the learned uncertainty weighting exp(-u(sigma)) * mse + u(sigma).
+D(a^t; sigma, s, d) with the intent d = (s_n - s)/||s_n - s|| optional (paper sec. 3.1: cond1 = s,
+cond2 = d). Trained on the mixture L = (1 - gamma) L_joint + gamma L_cond of paper eq. 3, where
+L_joint sees the state and the intent and L_cond the state alone; gamma is `state_only_weight`
+(public code: a deterministic mixture, gamma 0.5), with the learned uncertainty weighting
+exp(-u(sigma)) * mse + u(sigma).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import torch
 from torch import Tensor
 
 from csa_lightning.diffusion import edm
-from csa_lightning.modules.base import TransitionModule, load_checkpoint, substate
+from csa_lightning.modules.base import TransitionModule, load_checkpoint, renamed_argument, substate
 from csa_lightning.nets import ConditionalDenoiserMLP, LossWeightNet, Normalizer, Preconditioned
 
 # noise-level buckets for the per-bucket teacher loss (log-spaced over the EDM range)
@@ -43,19 +45,20 @@ class EDMTeacher(TransitionModule):
         p_mean: float = -1.2,  # public code / EDM
         p_std: float = 1.6,
         num_levels: int = 80,  # grid size when sigma_sampling == "grid" (public code N = 80)
-        cond_mixture_gamma: float = 0.5,  # paper eq. 3, public code 0.5
+        state_only_weight: float = 0.5,  # paper eq. 3's gamma: weight of the state-only loss; public code 0.5
         lr: float = 3e-4,  # public code: RAdam 3e-4
         weight_decay: float = 0.0,
         cosine_schedule: bool = True,
         val_sigmas: Sequence[float] = (0.01, 0.1, 0.5, 2.0, 10.0),
         val_sample_steps: int = 18,  # EDM's default Heun grid for sample-quality checks
+        cond_mixture_gamma: float | None = None,  # deprecated 0.1 name of state_only_weight (old configs / checkpoints)
     ) -> None:
         super().__init__(state_dim, action_dim, normalizer_stats)
         if sigma_sampling not in ("lognormal", "grid"):
             raise ValueError(f"sigma_sampling must be 'lognormal' or 'grid', got {sigma_sampling!r}")
-        if not 0.0 <= cond_mixture_gamma <= 1.0:
-            raise ValueError(f"cond_mixture_gamma must be in [0, 1], got {cond_mixture_gamma}")
-        self.save_hyperparameters()
+        state_only_weight = renamed_argument(state_only_weight, cond_mixture_gamma, "cond_mixture_gamma", "state_only_weight")
+        check_state_only_weight(state_only_weight)
+        self.save_hyperparameters(ignore=["cond_mixture_gamma"])
         self.denoiser = Preconditioned(
             ConditionalDenoiserMLP(action_dim, state_dim, hidden_dim, num_layers), False, sigma_min, sigma_data
         )
@@ -63,12 +66,9 @@ class EDMTeacher(TransitionModule):
 
     # --- the model ----------------------------------------------------------------------------
     def conditions(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """(normalised action, cond1, cond2) from a raw batch."""
+        """(normalised action, normalised state, intent) from a raw batch."""
         self.check_batch(batch)
-        action = self.normalizer.normalize_action(batch["action"])
-        cond1 = self.normalizer.normalize_state(batch["observation"])
-        cond2 = self.normalizer.direction(batch["observation"], batch["next_observation"])
-        return action, cond1, cond2
+        return denoiser_inputs(self.normalizer, batch)
 
     def sample_sigma(self, n: int) -> Tensor:
         hp = self.hparams
@@ -77,26 +77,24 @@ class EDMTeacher(TransitionModule):
         grid = edm.karras_sigmas(hp.num_levels, hp.sigma_min, hp.sigma_max, hp.rho, dtype=torch.float32).to(self.device)
         return grid[torch.randint(0, hp.num_levels, (n,), device=self.device)]
 
-    def joint_mask(self, n: int) -> Tensor:
-        """Deterministic mixture (paper eq. 3): the first (1 - gamma) n rows see cond2, the rest do not.
-        Same objective as (1 - gamma) L_joint + gamma L_cond over the full batch, at half the compute."""
-        return torch.arange(n, device=self.device) < round((1.0 - self.hparams.cond_mixture_gamma) * n)
+    def intent_mask(self, n: int) -> Tensor:
+        return intent_mask(n, self.hparams.state_only_weight, self.device)
 
-    def weighted_loss(self, action: Tensor, cond1: Tensor, cond2: Tensor | None, sigma: Tensor, noise: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    def weighted_loss(self, action: Tensor, state: Tensor, intent: Tensor | None, sigma: Tensor, noise: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
         """Per-sample (uncertainty-weighted loss, plain mse)."""
-        denoised = self.denoiser(action + edm.append_dims(sigma, action.ndim) * noise, sigma, cond1, cond2, mask)
+        denoised = self.denoiser(action + edm.append_dims(sigma, action.ndim) * noise, sigma, state, intent, mask)
         mse = (denoised - action).pow(2).mean(-1)
         u = self.loss_weight(sigma)
         return torch.exp(-u) * mse + u, mse
 
     def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
-        action, cond1, cond2 = self.conditions(batch)
+        action, state, intent = self.conditions(batch)
         bs = action.shape[0]
         sigma = self.sample_sigma(bs)
-        mask = self.joint_mask(bs)
-        per_sample, mse = self.weighted_loss(action, cond1, cond2, sigma, torch.randn_like(action), mask)
+        mask = self.intent_mask(bs)
+        per_sample, mse = self.weighted_loss(action, state, intent, sigma, torch.randn_like(action), mask)
         loss = per_sample.mean()
-        logs = {"losses/teacher": loss}
+        logs = {"losses/teacher": loss}  # _joint: rows with the intent (L_joint), _cond: state only (L_cond)
         if mask.any():
             logs["losses/teacher_joint"] = per_sample[mask].mean()
         if (~mask).any():
@@ -116,21 +114,21 @@ class EDMTeacher(TransitionModule):
 
     # --- validation ---------------------------------------------------------------------------
     def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> None:
-        action, cond1, cond2 = self.conditions(batch)
+        action, state, intent = self.conditions(batch)
         bs = action.shape[0]
         generator = torch.Generator(device=self.device).manual_seed(batch_idx)
         noise = torch.randn(action.shape, generator=generator, device=self.device)
         for s in self.hparams.val_sigmas:
             sigma = action.new_full((bs,), float(s))
-            _, mse = self.weighted_loss(action, cond1, cond2, sigma, noise, None)
+            _, mse = self.weighted_loss(action, state, intent, sigma, noise, None)
             self.log(f"val/denoise_mse_sigma_{s:g}", mse.mean(), batch_size=bs, sync_dist=True)
-        per_sample, _ = self.weighted_loss(action, cond1, cond2, self.sample_sigma(bs), noise, self.joint_mask(bs))
+        per_sample, _ = self.weighted_loss(action, state, intent, self.sample_sigma(bs), noise, self.intent_mask(bs))
         self.log("val/loss", per_sample.mean(), batch_size=bs, prog_bar=True, sync_dist=True)
         if batch_idx == 0:  # multi-step Heun sampling from pure noise: does the teacher reproduce expert actions?
             sigmas = torch.cat([self.grid(self.hparams.val_sample_steps), action.new_zeros(1)])
             start = noise * self.hparams.sigma_max
-            for name, c2 in (("joint", cond2), ("cond", None)):
-                sample = edm.heun_sample(lambda x, s: self.denoiser(x, s, cond1, c2), start, sigmas)
+            for name, given in (("joint", intent), ("cond", None)):  # metric names: the paper's L_joint / L_cond
+                sample = edm.heun_sample(lambda x, s: self.denoiser(x, s, state, given), start, sigmas)
                 self.log(f"val/heun_sample_mse_{name}", (sample - action).pow(2).mean(), batch_size=bs, sync_dist=True)
 
     def on_validation_epoch_end(self) -> None:
@@ -162,6 +160,24 @@ class EDMTeacher(TransitionModule):
         return denoiser, normalizer, meta
 
 
+def check_state_only_weight(weight: float) -> None:
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"state_only_weight (paper eq. 3's gamma) must be in [0, 1], got {weight}")
+
+
+def intent_mask(batch_size: int, state_only_weight: float, device: torch.device | str | None = None) -> Tensor:
+    """Deterministic mixture (paper eq. 3): the first (1 - gamma) rows see the intent (L_joint), the rest
+    the state alone (L_cond). Same objective as (1 - gamma) L_joint + gamma L_cond over the full batch,
+    at half the compute. Shared by the teacher and the student."""
+    return torch.arange(batch_size, device=device) < round((1.0 - state_only_weight) * batch_size)
+
+
+def denoiser_inputs(normalizer: Normalizer, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+    """(normalised action, normalised state, intent direction(s, s_n)) of a raw batch."""
+    s = batch["observation"]
+    return normalizer.normalize_action(batch["action"]), normalizer.normalize_state(s), normalizer.direction(s, batch["next_observation"])
+
+
 def denoiser_config(hp: Mapping[str, Any]) -> dict[str, Any]:
     keys = ("state_dim", "action_dim", "hidden_dim", "num_layers", "sigma_min", "sigma_max", "sigma_data", "rho")
     return {k: hp[k] for k in keys}
@@ -172,4 +188,4 @@ def build_denoiser(config: Mapping[str, Any], boundary_condition: bool) -> Preco
     return Preconditioned(net, boundary_condition, config["sigma_min"], config["sigma_data"])
 
 
-__all__ = ["EDMTeacher", "build_denoiser", "denoiser_config"]
+__all__ = ["EDMTeacher", "build_denoiser", "denoiser_config", "denoiser_inputs", "intent_mask"]

@@ -30,12 +30,13 @@ class SinusoidalEmbedding(nn.Module):
 
 
 class ConditionalDenoiserMLP(nn.Module):
-    """F(c_in a, c_noise, cond1, cond2) of the paper (sec. 3.1, Fig. 3).
+    """F(c_in a, c_noise, s, d) of the paper (sec. 3.1, Fig. 3; the paper's cond1 = s and cond2 = d).
 
-    The noisy action, the noise level, cond1 = s and the optional cond2 = direction of state change
-    are each embedded to `hidden_dim`; the condition embeddings are summed and added to the input of
-    every one of `num_layers` residual blocks. `cond2_mask` [B] selects the rows that see cond2 (the
-    rest are conditioned on the state alone, as plain CSA); cond2=None means no row sees it.
+    The noisy action, the noise level, the normalised `state` s and the optional `intent`
+    d = (s_n - s) / ||s_n - s|| (direction of the state change, `Normalizer.direction`) are each
+    embedded to `hidden_dim`; the condition embeddings are summed and added to the input of every
+    one of `num_layers` residual blocks. `intent_mask` [B] selects the rows that see the intent (the
+    rest are conditioned on the state alone, as plain CSA); intent=None means no row sees it.
     """
 
     def __init__(
@@ -50,28 +51,40 @@ class ConditionalDenoiserMLP(nn.Module):
         self.action_dim, self.state_dim = action_dim, state_dim
         self.action_embed = nn.Linear(action_dim, hidden_dim)
         self.time_embed = nn.Sequential(SinusoidalEmbedding(time_features), nn.Linear(time_features, hidden_dim), nn.SiLU())
-        self.cond1_embed = nn.Linear(state_dim, hidden_dim)
-        self.cond2_embed = nn.Linear(state_dim, hidden_dim)
+        self.state_embed = nn.Linear(state_dim, hidden_dim)
+        self.intent_embed = nn.Linear(state_dim, hidden_dim)
         self.blocks = nn.ModuleList(
             nn.Sequential(nn.LayerNorm(hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)) for _ in range(num_layers)
         )
         self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, action_dim))
         nn.init.zeros_(self.out[-1].weight)  # EDM-style: start as D = c_skip * x
         nn.init.zeros_(self.out[-1].bias)
+        self.register_load_state_dict_pre_hook(_rename_legacy_keys)
 
-    def forward(self, x: Tensor, c_noise: Tensor, cond1: Tensor, cond2: Tensor | None = None, cond2_mask: Tensor | None = None) -> Tensor:
-        cond = self.time_embed(c_noise * 1000.0) + self.cond1_embed(cond1)  # 1000 c_noise = 250 log(sigma)
-        if cond2 is not None:
-            c2 = self.cond2_embed(cond2)
-            cond = cond + (c2 if cond2_mask is None else c2 * cond2_mask.to(c2.dtype).unsqueeze(-1))
+    def forward(self, x: Tensor, c_noise: Tensor, state: Tensor, intent: Tensor | None = None, intent_mask: Tensor | None = None) -> Tensor:
+        cond = self.time_embed(c_noise * 1000.0) + self.state_embed(state)  # 1000 c_noise = 250 log(sigma)
+        if intent is not None:
+            d = self.intent_embed(intent)
+            cond = cond + (d if intent_mask is None else d * intent_mask.to(d.dtype).unsqueeze(-1))
         h = self.action_embed(x)
         for block in self.blocks:
             h = h + block(h + cond)
         return self.out(h)
 
 
+# state-dict keys of checkpoints written before the cond1 / cond2 -> state / intent rename
+LEGACY_KEYS = {"cond1_embed.": "state_embed.", "cond2_embed.": "intent_embed."}
+
+
+def _rename_legacy_keys(module: nn.Module, state_dict: dict, prefix: str, *args) -> None:
+    """load_state_dict pre-hook: old checkpoints (and resumed runs) load under the new names."""
+    for old, new in LEGACY_KEYS.items():
+        for key in [k for k in state_dict if k.startswith(prefix + old)]:
+            state_dict[prefix + new + key[len(prefix + old):]] = state_dict.pop(key)
+
+
 class Preconditioned(nn.Module):
-    """D(x; sigma, cond) = c_skip x + c_out F(c_in x, c_noise, cond): EDM (teacher) or consistency (student)."""
+    """D(x; sigma, s, d) = c_skip x + c_out F(c_in x, c_noise, s, d): EDM (teacher) or consistency (student)."""
 
     def __init__(self, net: ConditionalDenoiserMLP, boundary_condition: bool, sigma_min: float, sigma_data: float) -> None:
         super().__init__()
@@ -79,13 +92,13 @@ class Preconditioned(nn.Module):
         self.boundary_condition = boundary_condition
         self.sigma_min, self.sigma_data = sigma_min, sigma_data
 
-    def forward(self, x: Tensor, sigma: Tensor, cond1: Tensor, cond2: Tensor | None = None, cond2_mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, sigma: Tensor, state: Tensor, intent: Tensor | None = None, intent_mask: Tensor | None = None) -> Tensor:
         s = edm.append_dims(sigma.to(x.dtype), x.ndim)
         if self.boundary_condition:
             c_skip, c_out, c_in = edm.consistency_scalings(s, self.sigma_min, self.sigma_data)
         else:
             c_skip, c_out, c_in = edm.edm_scalings(s, self.sigma_data)
-        return c_skip * x + c_out * self.net(c_in * x, edm.noise_conditioning(sigma.to(x.dtype)), cond1, cond2, cond2_mask)
+        return c_skip * x + c_out * self.net(c_in * x, edm.noise_conditioning(sigma.to(x.dtype)), state, intent, intent_mask)
 
 
 class LossWeightNet(nn.Module):

@@ -87,6 +87,8 @@ class Normalizer(nn.Module):
         return (action + 1.0) * 0.5 * span + self.action_min
 
     def clip_action(self, action: Tensor) -> Tensor:
+        """Clip to [action_low, action_high]. NaN stays NaN (never silently mapped to a bound):
+        `Copilot.act` raises on a non-finite output instead."""
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
     def normalize_delta(self, delta: Tensor) -> Tensor:
@@ -96,8 +98,8 @@ class Normalizer(nn.Module):
         return delta * self.delta_std + self.delta_mean
 
     def direction(self, state: Tensor, next_state: Tensor) -> Tensor:
-        """cond2 = (s_n - s) / ||s_n - s|| (paper, sec. 3.1), measured in standardised state units so
-        that no single state dimension dominates; zero where the state does not move."""
+        """The intent d = (s_n - s) / ||s_n - s|| (the paper's cond2, sec. 3.1), measured in standardised
+        state units so that no single state dimension dominates; zero where the state does not move."""
         delta = (next_state - state) / self.state_std
         norm = delta.norm(dim=-1, keepdim=True)
         return torch.where(norm > 1e-8, delta / norm.clamp_min(1e-8), torch.zeros_like(delta))
