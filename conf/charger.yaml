@@ -39,7 +39,7 @@ evaluate:                      # -> results.json / results.md / alpha_sweep.png 
   # calibrated for our scripted expert (DEFAULT_EPS["charger"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.60, noised 0.10, slow 0.40) assume its own expert
   pilots: {noisy: 0.10, laggy: 0.67, noised: 0.05, slow: 0.78}
-  copilots: [none, csa, csa-joint, ddpm]
+  copilots: [none, csa, csa-dagger, ddpm]
   # reduced grid for CPU, low because these tasks are millimetre-precise (DEFAULT_ALPHAS in
   # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
   # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50

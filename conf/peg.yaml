@@ -39,7 +39,7 @@ evaluate:                      # -> results.json / results.md / alpha_sweep.png 
   # calibrated for our scripted expert (DEFAULT_EPS["peg"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.80, noised 0.20, slow 0.65) assume its own expert
   pilots: {noisy: 0.10, laggy: 0.60, noised: 0.08, slow: 0.68}
-  copilots: [none, csa, csa-joint, ddpm]
+  copilots: [none, csa, csa-dagger, ddpm]
   # reduced grid for CPU, low because these tasks are millimetre-precise (DEFAULT_ALPHAS in
   # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
   # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50

@@ -40,7 +40,7 @@ def test_smoke_chain_writes_checkpoints_events_and_table(smoke):
         assert (run / "eval" / name).is_file(), name
     assert "Surrogate" in smoke["stdout"] and "csa" in smoke["stdout"]
     rows = json.loads((run / "eval" / "results.json").read_text())["rows"]
-    assert {r["copilot"] for r in rows} >= {"none", "csa", "csa-joint"}
+    assert {r["copilot"] for r in rows} >= {"none", "csa", "csa-dagger"}
     assert all(r["nfe"] == 1 for r in rows if r["copilot"].startswith("csa"))
 
 
@@ -52,7 +52,7 @@ def test_smoke_copilot_beats_the_noisy_surrogate(smoke):
     from csa_lightning.pilots import make_pilot
     from csa_lightning.seeds import episode_seeds
 
-    copilot = CSACopilot.from_checkpoint(smoke["run"] / "student" / "checkpoints" / "best.ckpt", joint=False)
+    copilot = CSACopilot.from_checkpoint(smoke["run"] / "student" / "checkpoints" / "best.ckpt", dagger=False)
     env = make_batched_env("lander", 40)
     pilot = make_pilot("noisy", make_expert("heuristic", "lander"), 0.3, env.spec.action_low, env.spec.action_high)
     seeds = episode_seeds("report", 11, 40)

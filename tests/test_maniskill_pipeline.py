@@ -77,7 +77,7 @@ def test_smoke_chain_runs_to_the_end(chains, task):
     results = json.loads((run / "eval" / "results.json").read_text())
     assert results, "empty results.json"
     md = (run / "eval" / "results.md").read_text()
-    for copilot in ("none", "csa", "csa-joint"):
+    for copilot in ("none", "csa", "csa-dagger"):
         assert f"| {copilot} |" in md
 
 

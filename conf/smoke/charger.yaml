@@ -41,7 +41,7 @@ stages:
         {class_path: lightning.pytorch.callbacks.LearningRateMonitor, init_args: {logging_interval: step}}]
 evaluate:
   pilots: {noisy: 0.10}
-  copilots: [none, csa, csa-joint]
+  copilots: [none, csa, csa-dagger]
   alphas: [0.4]
   seeds: 1
   episodes_per_seed: 4

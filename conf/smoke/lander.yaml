@@ -27,7 +27,7 @@ stages:
       - --trainer.check_val_every_n_epoch=30   # one validation (with surrogate rollouts) at the end
 evaluate:
   pilots: {noisy: 0.30}
-  copilots: [none, csa, csa-joint]
+  copilots: [none, csa, csa-dagger]
   alphas: [0.2, 0.3]
   seeds: 1
   episodes_per_seed: 10

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 
+from csa_lightning.copilots import CSA, CSA_DAGGER
 from csa_lightning.envs import make_batched_env
 from csa_lightning.evaluation.rollout import rollout
 from csa_lightning.experts import make_expert
@@ -34,7 +35,7 @@ class RolloutCallback(Callback):
         pilots: Mapping[str, float] | None = None,  # name -> flaw eps; default: the task's (pilots.DEFAULT_EPS[env])
         alphas: Sequence[float] | None = None,  # default: the task's (pilots.DEFAULT_ALPHAS[env])
         episodes: int = 20,
-        joint: Sequence[bool] = (False, True),
+        dagger: Sequence[bool] = (False, True),  # plain CSA and CSA-dagger (the forward model's intent)
         seed: int | None = None,  # default: the pipeline seed (seed_everything, PL_GLOBAL_SEED)
         env_kwargs: dict[str, Any] | None = None,
         expert_kwargs: dict[str, Any] | None = None,
@@ -44,7 +45,7 @@ class RolloutCallback(Callback):
         self.pilots = dict(pilots) if pilots is not None else None
         self.alphas = [float(a) for a in alphas] if alphas is not None else None
         self.episodes = episodes
-        self.joint = list(joint)
+        self.dagger = list(dagger)
         self.seed = seed
         self.env_kwargs = dict(env_kwargs) if env_kwargs is not None else None
         self.expert_kwargs = dict(expert_kwargs) if expert_kwargs is not None else None
@@ -119,11 +120,11 @@ class RolloutCallback(Callback):
                 self._surrogate[pilot_name] = rollout(env, pilot, None, 0.0, seeds, pilot_seed=self.pilot_seed(pilot_name)).summary()
             for key in ("success", "crash"):
                 metrics[f"rollout/{pilot_name}/surrogate/{key}"] = self._surrogate[pilot_name][key]
-            for joint in self.joint:
-                if joint and getattr(pl_module, "forward_model", None) is None:
+            for dagger in self.dagger:
+                if dagger and getattr(pl_module, "forward_model", None) is None:
                     continue
-                variant = "csa-joint" if joint else "csa"
-                copilot = pl_module.as_copilot(joint=joint)
+                variant = CSA_DAGGER if dagger else CSA
+                copilot = pl_module.as_copilot(dagger=dagger)
                 successes = []
                 for alpha in self.alphas:
                     summary = rollout(env, pilot, copilot, alpha, seeds, pilot_seed=self.pilot_seed(pilot_name)).summary()
@@ -132,7 +133,7 @@ class RolloutCallback(Callback):
                     successes.append(summary["success"])
                 curves.setdefault(pilot_name, {})[variant] = successes
                 metrics[f"rollout/{pilot_name}/{variant}/best_success"] = max(successes)
-                if not joint:
+                if not dagger:
                     best_per_pilot.append(max(successes))
         metrics[SCORE] = float(np.mean(best_per_pilot)) if best_per_pilot else 0.0
         self._curves = curves

@@ -4,22 +4,23 @@ from __future__ import annotations
 
 from typing import Mapping
 
+from csa_lightning.copilots import CSA, CSA_DAGGER, DDPM, EDM_TEACHER, EDM_TEACHER_DAGGER, NONE, canonical_copilot_name
 from csa_lightning.copilots.base import Copilot, NoCopilot
 from csa_lightning.envs import EnvSpec
 
-KNOWN_COPILOTS = ("none", "csa", "csa-joint", "edm-teacher", "edm-teacher-joint", "ddpm")
 
-
-def check_names(names: list[str] | tuple[str, ...]) -> None:
-    unknown = [n for n in names if n not in KNOWN_COPILOTS]
-    if unknown:
-        raise SystemExit(f"unknown copilot(s) {unknown}; known: {list(KNOWN_COPILOTS)}")
+def canonical_names(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """The canonical names (deprecated aliases such as csa-joint map to csa-dagger); unknown is an error."""
+    try:
+        return tuple(canonical_copilot_name(n) for n in names)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
 
 
 def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec: EnvSpec, device: str = "cpu",
                    teacher_steps: int = 18, seed: int = 0) -> dict[str, Copilot]:
     """name -> Copilot; a copilot whose checkpoint is missing or of other dims is a clear error."""
-    check_names(names)
+    names = canonical_names(names)
 
     def ckpt(stage: str) -> str:
         if stage not in checkpoints:
@@ -28,18 +29,18 @@ def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec:
 
     copilots: dict[str, Copilot] = {}
     for name in names:
-        if name == "none":
+        if name == NONE:
             copilots[name] = NoCopilot(spec.state_dim, spec.action_dim)
-        elif name in ("csa", "csa-joint"):
+        elif name in (CSA, CSA_DAGGER):
             from csa_lightning.copilots.csa import CSACopilot
 
-            copilots[name] = CSACopilot.from_checkpoint(ckpt("student"), joint=name == "csa-joint", device=device)
-        elif name.startswith("edm-teacher"):
+            copilots[name] = CSACopilot.from_checkpoint(ckpt("student"), dagger=name == CSA_DAGGER, device=device)
+        elif name in (EDM_TEACHER, EDM_TEACHER_DAGGER):
             from csa_lightning.copilots.teacher import TeacherCopilot
 
-            joint = name.endswith("joint")
-            copilots[name] = TeacherCopilot.from_checkpoint(ckpt("teacher"), ckpt("forward") if joint else None, joint=joint, steps=teacher_steps, device=device)
-        elif name == "ddpm":
+            dagger = name == EDM_TEACHER_DAGGER
+            copilots[name] = TeacherCopilot.from_checkpoint(ckpt("teacher"), ckpt("forward") if dagger else None, dagger=dagger, steps=teacher_steps, device=device)
+        elif name == DDPM:
             from csa_lightning.copilots.ddpm import DDPMCopilot
 
             copilots[name] = DDPMCopilot.from_checkpoint(ckpt("ddpm"), device=device, seed=seed)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping, Sequence
 
+from csa_lightning.evaluation.copilots import canonical_names
 from csa_lightning.seeds import BLOCK, MAX_BLOCKS
 from csa_lightning.tasks import Task
 
@@ -32,7 +33,7 @@ class EvaluationPlan:
     out_dir: str
     pipeline_seed: int = 0
     pilots: Mapping[str, float] = field(default_factory=dict)  # name -> flaw eps; default task.eps
-    copilots: Sequence[str] = ("none", "csa", "csa-joint")
+    copilots: Sequence[str] = ("none", "csa", "csa-dagger")
     alphas: Sequence[float] = ()  # default task.alphas
     seeds: Sequence[int] = tuple(range(PAPER_SEEDS))
     selection_seeds: Sequence[int] = tuple(range(SELECTION_SEEDS))
@@ -119,7 +120,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
             out_dir=str(settings["out_dir"]),
             pipeline_seed=int(pipeline_seed),
             pilots=pilots,
-            copilots=tuple(settings.get("copilots") or ("none", "csa", "csa-joint")),
+            copilots=canonical_names(tuple(settings.get("copilots") or ("none", "csa", "csa-dagger"))),
             alphas=tuple(float(a) for a in settings.get("alphas") or ()),
             checkpoints=dict(checkpoints),
             **kwargs,

@@ -73,7 +73,7 @@ def _header(report: Mapping[str, Any]) -> list[str]:
         selection,
         f"Inference time: median ± std wall time of one `act` call at batch 1 on {dev['name']} ({dev['description']}, "
         f"{dev['torch_num_threads']} torch threads), after warm-up. NFE: denoiser calls per action "
-        "(CSA-dagger / joint variants add one forward-model call).",
+        "(the -dagger variants add one forward-model call).",
         "",
     ]
 
