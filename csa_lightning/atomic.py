@@ -79,13 +79,34 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    swap_directory(tmp, target)
+
+
+def swap_directory(finished: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Move the complete folder `finished` onto `target` (same file system); the old `target` is
+    renamed aside first and deleted only once the new one is in place (`recover_directory` undoes
+    a kill between the two renames)."""
+    finished, target = Path(finished), Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
     old = None
     if target.exists():
         old = Path(tempfile.mkdtemp(prefix=f"{target.name}.old-", dir=target.parent))
         os.replace(target, old / target.name)
-    os.replace(tmp, target)
+    os.replace(finished, target)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def ensure_writable(folder: str | os.PathLike, what: str = "output folder") -> Path:
+    """Create `folder` and prove it writable now, before hours of work end in a failed write."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
+            pass
+    except OSError as err:
+        raise PermissionError(f"the {what} {str(folder)!r} is not writable ({err.strerror or err}): choose another path") from None
+    return folder
 
 
 def recover_directory(target: str | os.PathLike) -> None:
@@ -110,4 +131,6 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "ensure_writable",
+    "swap_directory",
 ]

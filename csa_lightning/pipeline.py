@@ -3,8 +3,10 @@
 A pipeline config names its stages and their artefacts:
   data:     where the expert dataset lives and how it is collected (`collect`)
   stages:   teacher / forward / student (and any other), each a LightningCLI stage config run with
-            `fit`; its artefact is <run_dir>/<stage>/checkpoints/{best,last}.ckpt and is reused when
-            present and `reuse: true`
+            `fit`; its artefact is <run_dir>/<stage>/checkpoints/{best,last}.ckpt, trained in
+            <run_dir>/.staging/<stage> and swapped in with a completion record only when it finished
+            (csa_lightning/artefacts.py), reused when that record exists and `reuse: true`; a killed
+            stage resumes from its staging last.ckpt (written every `checkpoint_every` steps)
   evaluate: the final surrogate-vs-copilot table (`evaluate`)
 The task (env, env kwargs, expert, pilots' eps, alphas) is resolved once into a `Task` and handed
 to every stage as a plain value. Every stage gets `--seed_everything <seed>`, the dataset path and
@@ -22,20 +24,24 @@ import json
 import logging
 import os
 import re
-import shutil
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 import yaml
 
+from csa_lightning.atomic import ensure_writable
+from csa_lightning.artefacts import begin, completion_record, config_hash, finish, staging_root
 from csa_lightning.tasks import Task
 
 log = logging.getLogger("csa_lightning")
 
 PLACEHOLDER = re.compile(r"\{(run_dir|seed|data_path)\}")
 PIPELINE_KEYS = {"seed", "run_dir", "data", "stages", "evaluate", "calibrate", "train_expert"}
-STAGE_KEYS = {"config", "reuse", "args", "checkpoint"}
+STAGE_KEYS = {"config", "reuse", "args", "checkpoint", "checkpoint_every"}
+# a stage writes last.ckpt at least this often (steps), so that a killed stage resumes close to where
+# it stopped; a stage's `checkpoint_every:` overrides it (0: only the stage config's own checkpoints)
+CHECKPOINT_EVERY = 500
 
 
 def config_path(args: Sequence[str]) -> str | None:
@@ -139,6 +145,16 @@ class Pipeline:
         kwargs["expert_kwargs"] = self.task.expert_kwargs
         return collect(**kwargs, overwrite=overwrite)
 
+    def reusable(self, name: str) -> bool:
+        """A finished artefact: a checkpoint and its completion record (a killed run has none)."""
+        if self.stages[name].get("checkpoint"):
+            return self.artefact(name).is_file()
+        if self.artefact(name).is_file() and completion_record(self.stage_dir(name)) is None:
+            print(f"[csa] stage {name}: {self.artefact(name)} has no completion record (killed, or made by an older "
+                  "version): training it again", flush=True)
+            return False
+        return self.artefact(name).is_file()
+
     def upstream_args(self, name: str, given: Sequence[str]) -> list[str]:
         """`--model.init_args.<stage>_checkpoint=<artefact>` for every other stage the model takes."""
         params = _model_init_params(self.stages[name]["config"])
@@ -162,35 +178,70 @@ class Pipeline:
             "--data.env_kwargs", json.dumps(dict(task.env_kwargs)),
             "--data.expert", task.expert,
             "--data.expert_kwargs", json.dumps(dict(task.expert_kwargs)),
-            "--trainer.logger.init_args.save_dir", self.run_dir,
+            "--trainer.logger.init_args.save_dir", str(staging_root(self.run_dir)),
             *self.upstream_args(name, own),
+            *self.periodic_checkpoint_args(name),
             *own,
         ]
 
+    def periodic_checkpoint_args(self, name: str) -> list[str]:
+        every = _integer(self.stages[name].get("checkpoint_every", CHECKPOINT_EVERY), f"{self.path}: stages.{name}.checkpoint_every")
+        if every <= 0:
+            return []
+        callback = {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                    "init_args": {"every_n_train_steps": every, "save_last": True, "save_top_k": 0, "enable_version_counter": False}}
+        return [f"--trainer.callbacks+={json.dumps(callback)}"]
+
     def fit_stage(self, name: str, extra_args: Sequence[str] = ()) -> Path:
+        """Train stage `name` in its staging folder, resuming a killed run of the same config, and
+        swap the finished folder onto <run_dir>/<stage> with its completion record."""
         from csa_lightning.lightning_cli import run_lightning_cli
 
         args = self.stage_args(name, extra_args)
+        upstream = [str((completion_record(self.stage_dir(o)) or {}).get("config_hash")) for o in self.stages if o != name]
+        digest = config_hash([*args, *upstream], self.stages[name]["config"])
+        staging = staging_root(self.run_dir) / name
+        resume = begin(staging, digest)
+        if resume is not None:
+            print(f"[csa] stage {name}: resuming the killed run from {resume}", flush=True)
+            args = [*args, "--ckpt_path", str(resume)]
         log.info("stage %s: python -m csa_lightning %s", name, " ".join(args))
-        run_lightning_cli(args)
+        t0 = time.perf_counter()
+        cli = run_lightning_cli(args)
+        # the final weights: a ModelCheckpoint writes last.ckpt only at its own cadence (validation
+        # epochs, every N steps), so the last steps before max_steps would otherwise be lost
+        cli.trainer.save_checkpoint(staging / "checkpoints" / "last.ckpt")
+        finish(staging, self.stage_dir(name), digest, args, time.perf_counter() - t0)
         artefact = self.artefact(name)
         if not artefact.is_file():
             raise RuntimeError(f"stage {name!r} finished but wrote no checkpoint at {artefact}")
         return artefact
 
+    def check_outputs(self) -> None:
+        """Every folder this pipeline writes is writable, checked before any work starts."""
+        try:
+            ensure_writable(self.run_dir, "run directory")
+            ensure_writable(Path(self.data["path"]).parent, "dataset folder")
+            if self.cfg.get("evaluate"):
+                ensure_writable(self.evaluation_plan().out_dir, "evaluation folder")
+        except PermissionError as err:
+            raise SystemExit(f"{self.path}: {err}") from None
+
     def run(self, force: Sequence[str] = (), extra_args: Sequence[str] = ()) -> None:
+        self.check_outputs()
+        unknown = [name for name in force if name not in self.stages]
+        if unknown:
+            raise SystemExit(f"--force {','.join(unknown)}: no such stage; stages: {list(self.stages)}")
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         self.collect()
         timings["collect"] = time.perf_counter() - t0
         for name, stage in self.stages.items():
-            artefact = self.artefact(name)
-            if stage.get("reuse", True) and name not in force and artefact.is_file():
-                print(f"[csa] stage {name}: reusing {artefact}", flush=True)
+            reuse = _boolean(stage.get("reuse", True), f"{self.path}: stages.{name}.reuse")
+            if reuse and name not in force and self.reusable(name):
+                print(f"[csa] stage {name}: reusing {self.artefact(name)}", flush=True)
                 continue
-            if self.stage_dir(name).exists() and not stage.get("reuse", True) or name in force:
-                shutil.rmtree(self.stage_dir(name) / "checkpoints", ignore_errors=True)
             print(f"[csa] stage {name}: training ({stage['config']})", flush=True)
             t0 = time.perf_counter()
             self.fit_stage(name, extra_args)
@@ -254,6 +305,12 @@ def _model_init_params(stage_config: str) -> set[str]:
 def _integer(value: Any, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise SystemExit(f"{where} must be an integer, got {value!r}")
+    return value
+
+
+def _boolean(value: Any, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise SystemExit(f"{where} must be true or false, got {value!r}")
     return value
 
 

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from csa_lightning.envs import env_spec, make_batched_env
 from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
 from csa_lightning.experts import make_expert
-from csa_lightning.atomic import atomic_directory, recover_directory
+from csa_lightning.atomic import atomic_directory, ensure_writable, recover_directory
 from csa_lightning.seeds import describe
 from csa_lightning.versions import library_versions
 
@@ -81,6 +81,7 @@ def collect(
     if target.exists() and existing is None and not overwrite:
         raise FileExistsError(f"{target} exists but has no {METADATA}: it is not a complete dataset; remove it or pass overwrite")
 
+    ensure_writable(target.parent, "dataset folder")  # before the collection, not after it
     torch.manual_seed(seed)
     spec = env_spec(env, **env_kwargs)
     policy = make_expert(expert, env, **expert_kwargs)

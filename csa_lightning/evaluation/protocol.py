@@ -21,7 +21,7 @@ from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
-from csa_lightning.atomic import atomic_write_json, atomic_write_text
+from csa_lightning.atomic import atomic_write_json, atomic_write_text, ensure_writable
 from csa_lightning.copilots.base import Copilot, NoCopilot
 from csa_lightning.evaluation.copilots import build_copilots, check_dims
 from csa_lightning.evaluation.plan import NONE, EvaluationPlan
@@ -186,7 +186,7 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
     """
     from tqdm.auto import tqdm
 
-    os.makedirs(plan.out_dir, exist_ok=True)  # fail before any work if the folder cannot be made
+    ensure_writable(plan.out_dir, "evaluation folder")  # fail before any work, not after it
     spec = plan.task.spec
     parallel = copilots is None and (executor is not None or plan.workers > 1)
     local = None if parallel else UnitRunner(plan, copilots)
