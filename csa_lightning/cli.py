@@ -25,6 +25,9 @@ OWN_SUBCOMMANDS = {
     "evaluate": "run the evaluation protocol (pilots x copilots x alphas x seeds) -> results.json/.md, plots",
     "calibrate": "sweep each surrogate pilot's flaw eps and plot success vs eps",
     "train-expert": "train a TorchRL expert (SAC / PPO) for a task",
+    "export": "export a student checkpoint to ONNX (torch-free deployment, csa_lightning.runtime)",
+    "play": "fly the lander yourself with the copilot (pygame window), recording the session",
+    "replay": "render a recorded play session to a video (and TensorBoard)",
 }
 
 USAGE = """usage: python -m csa_lightning <subcommand> [--config FILE] [options]
@@ -190,7 +193,27 @@ def _train_expert(args: Sequence[str]) -> None:
     train_expert(**settings)
 
 
-SUBCOMMANDS = {"fit": _fit, "collect": _collect, "evaluate": _evaluate, "calibrate": _calibrate, "train-expert": _train_expert}
+def _lazy(module: str) -> Any:
+    """A subcommand whose code lives in `module` (its `main(args)`), imported only when run."""
+
+    def run(args: Sequence[str]) -> None:
+        import importlib
+
+        importlib.import_module(module).main(list(args))
+
+    return run
+
+
+SUBCOMMANDS = {
+    "fit": _fit,
+    "collect": _collect,
+    "evaluate": _evaluate,
+    "calibrate": _calibrate,
+    "train-expert": _train_expert,
+    "export": _lazy("csa_lightning.deploy.export"),
+    "play": _lazy("csa_lightning.human.play"),
+    "replay": _lazy("csa_lightning.human.replay"),
+}
 
 
 def run_subcommand(command: str, args: Sequence[str]) -> None:
