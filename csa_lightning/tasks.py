@@ -8,9 +8,9 @@ calibration and RL training, so that no stage re-derives a task fact by its own 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
-from csa_lightning.envs import EnvSpec, env_spec, make_batched_env
+from csa_lightning.envs import EnvSpec, env_spec, make_batched_env, register_gym_env
 from csa_lightning.envs.base import BatchedEnv
 
 
@@ -76,4 +76,41 @@ class Task:
         return cls(**{k: d[k] for k in ("env", "env_kwargs", "expert", "expert_kwargs", "eps", "alphas") if k in d})
 
 
-__all__ = ["Task"]
+def register(
+    name: str,
+    make_env: Callable[..., Any],
+    expert: Any,
+    *,
+    expert_name: str = "scripted",
+    max_episode_steps: int | None = None,
+    eps: Mapping[str, float] | None = None,
+    alphas: Sequence[float] | None = None,
+) -> Task:
+    """Register a gymnasium task in this process and return its `Task` record.
+
+    `make_env(**env_kwargs)` returns a gymnasium env meeting `csa_lightning.envs.gym_task`'s contract;
+    `expert` is an expert class (built with expert_kwargs), function or module (the contract in
+    `csa_lightning.experts`), registered as `expert_name` for this env. `eps` (pilot -> flaw eps) and
+    `alphas` become the task's defaults (`pilots.DEFAULT_EPS` / `DEFAULT_ALPHAS`, read by the rollout
+    callback and evaluation). The registration lives in this process only: for the CLI and
+    evaluation's worker processes name the env and expert by ``module:attribute`` references instead.
+    """
+    from csa_lightning.experts import expert_factory, register_expert
+    from csa_lightning.pilots import DEFAULT_ALPHAS, DEFAULT_EPS, PILOT_NAMES
+
+    if eps is not None:
+        unknown = sorted(set(eps) - set(PILOT_NAMES))
+        if unknown:
+            raise ValueError(f"register({name!r}): unknown pilot(s) {unknown} in eps; pilots: {list(PILOT_NAMES)}")
+    if alphas is not None and not (alphas and all(0.0 < float(a) <= 1.0 for a in alphas)):
+        raise ValueError(f"register({name!r}): alphas must be a non-empty list in (0, 1], got {alphas!r}")
+    register_gym_env(name, make_env, max_episode_steps)
+    register_expert(expert_name, name, expert_factory(expert, expert_name))
+    if eps is not None:
+        DEFAULT_EPS[name] = {str(k): float(v) for k, v in eps.items()}
+    if alphas is not None:
+        DEFAULT_ALPHAS[name] = tuple(float(a) for a in alphas)
+    return Task(env=name, expert=expert_name)
+
+
+__all__ = ["Task", "register"]

@@ -17,7 +17,8 @@ stages:
   forward:
     config: conf/stages/forward.yaml
     reuse: true
-    args: [--trainer.max_steps=300, --data.batch_size=1024, --trainer.check_val_every_n_epoch=20]
+    # 300 steps are ~16.7 epochs of the 19K training rows at 1024: validate at epoch 16 (once, near the end)
+    args: [--trainer.max_steps=300, --data.batch_size=1024, --trainer.check_val_every_n_epoch=16]
   student:
     config: conf/stages/student.yaml
     reuse: false

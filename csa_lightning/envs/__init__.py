@@ -1,15 +1,19 @@
 """Task environments behind one interface (`BatchedEnv`) plus a name -> factory registry.
 
 `make_batched_env("lander", num_envs)` builds a runner; `env_spec("lander")` gives its static
-`EnvSpec` without building any env. A new task subclasses `BatchedEnvBase` (it writes its reset
-and step; the bookkeeping is shared) and calls `register_env`. Importing this package registers
-``csa/GoalLunarLander-v0`` with gymnasium.
+`EnvSpec` without building any env. A new task either subclasses `BatchedEnvBase` (it writes its
+reset and step; the bookkeeping is shared) and calls `register_env`, or is a gymnasium env that
+meets the contract of `csa_lightning.envs.gym_task` and is named by a ``module.path:factory``
+reference (``data.env: my_pkg.envs:make_env``, imported on first use: nothing to register, and
+spawned evaluation workers resolve it too) or registered with `register_gym_env`. Importing this
+package registers ``csa/GoalLunarLander-v0`` with gymnasium.
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable
 
+from csa_lightning.envs import gym_task, reference
 from csa_lightning.envs.base import BatchedEnv, BatchedEnvBase, EnvSpec
 from csa_lightning.envs.lander import (
     ENV_ID as GOAL_LUNAR_LANDER_ID,
@@ -30,6 +34,13 @@ _ENVS: dict[str, tuple[Callable[..., BatchedEnv], Callable[..., EnvSpec]]] = {
 def register_env(name: str, factory: Callable[..., BatchedEnv], spec: Callable[..., EnvSpec]) -> None:
     """Add a task: `factory(num_envs, **kwargs)` builds its runner, `spec(**kwargs)` its EnvSpec."""
     _ENVS[name] = (factory, spec)
+
+
+def register_gym_env(name: str, make_env: Callable[..., Any], max_episode_steps: int | None = None) -> None:
+    """Add a gymnasium task: `make_env(**env_kwargs)` returns a `gymnasium.Env` meeting the contract of
+    `csa_lightning.envs.gym_task` (Box actions, info success / crash); `max_episode_steps` overrides
+    the env's own limit."""
+    register_env(name, *gym_task.registration(name, make_env, max_episode_steps))
 
 
 def _maniskill(task: str) -> tuple[Callable[..., BatchedEnv], Callable[..., EnvSpec]]:
@@ -57,10 +68,17 @@ def available_envs() -> list[str]:
 
 
 def _lookup(name: str):
+    if name not in _ENVS and reference.is_reference(name):
+        make_env = reference.resolve(name, "env")
+        if not callable(make_env):
+            raise TypeError(f"env reference {name!r} names a {type(make_env).__name__}; it must name a gymnasium env class or factory")
+        register_gym_env(name, make_env)
     try:
         return _ENVS[name]
     except KeyError:
-        raise ValueError(f"unknown env {name!r}; known: {available_envs()}") from None
+        raise ValueError(
+            f"unknown env {name!r}; known: {available_envs()}, or name your own gymnasium env as 'package.module:factory'"
+        ) from None
 
 
 def make_batched_env(name: str, num_envs: int, **kwargs: Any) -> BatchedEnv:
@@ -86,4 +104,5 @@ __all__ = [
     "env_spec",
     "make_batched_env",
     "register_env",
+    "register_gym_env",
 ]

@@ -9,7 +9,7 @@ this package); the maths lives in `csa_lightning.diffusion.ddpm`.
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -74,9 +74,11 @@ class DDPMBaseline(TransitionModule):
         weight_decay: float = 0.0,  # predecessor: plain Adam
         cosine_schedule: bool = False,  # predecessor: constant learning rate
         val_forward_ratio: float = 0.4,  # predecessor Args.fwd_diff_ratio (its gamma): partial-diffusion check in validation
+        action_low: Sequence[float] | None = None,  # the env's action bounds, which the copilot clips to; default: those in
+        action_high: Sequence[float] | None = None,  # normalizer_stats (the CLI links the dataset's), else datamodule.action_bounds
         val_gamma: float | None = None,  # deprecated 0.1 name of val_forward_ratio (old configs / checkpoints)
     ) -> None:
-        super().__init__(state_dim, action_dim, normalizer_stats)
+        super().__init__(state_dim, action_dim, normalizer_stats, action_low, action_high)
         val_forward_ratio = renamed_argument(val_forward_ratio, val_gamma, "val_gamma", "val_forward_ratio")
         if beta_schedule not in ddpm.BETA_SCHEDULES:
             raise ValueError(f"beta_schedule must be one of {ddpm.BETA_SCHEDULES}, got {beta_schedule!r}")

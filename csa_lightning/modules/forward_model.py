@@ -6,7 +6,7 @@ What matters is therefore the direction of the predicted change, reported as a c
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from torch import Tensor, nn
 
@@ -29,6 +29,7 @@ class ForwardPredictor(nn.Module):
 
 class ForwardModel(TransitionModule):
     checkpoint_kind = "forward_model"
+    hparams_metrics = ("val/loss", "val/direction_cosine")
 
     def __init__(
         self,
@@ -40,8 +41,10 @@ class ForwardModel(TransitionModule):
         lr: float = 1e-3,
         weight_decay: float = 0.0,
         cosine_schedule: bool = True,
+        action_low: Sequence[float] | None = None,  # the env's action bounds, which the copilot clips to; default: those in
+        action_high: Sequence[float] | None = None,  # normalizer_stats (the CLI links the dataset's), else datamodule.action_bounds
     ) -> None:
-        super().__init__(state_dim, action_dim, normalizer_stats)
+        super().__init__(state_dim, action_dim, normalizer_stats, action_low, action_high)
         self.save_hyperparameters()
         self.net = ForwardDynamicsMLP(state_dim, action_dim, hidden_dim, num_layers)
 

@@ -8,7 +8,7 @@ where f_target is an EMA of the student (no gradient). Boundary scalings make f(
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
 class ConsistencyStudent(TransitionModule):
     checkpoint_kind = "consistency_student"
+    hparams_metrics = ("charts/rollout_success", "val/loss")
 
     def __init__(
         self,
@@ -41,6 +42,8 @@ class ConsistencyStudent(TransitionModule):
         state_dim: int | None = None,  # checked against the teacher when given (linked from the data)
         action_dim: int | None = None,
         normalizer_stats: Mapping[str, Any] | None = None,  # ignored: the student uses the teacher's scaling
+        action_low: Sequence[float] | None = None,  # the env's action bounds; default: the teacher's
+        action_high: Sequence[float] | None = None,
         cond_mixture_gamma: float | None = None,  # deprecated 0.1 name of state_only_weight (old configs / checkpoints)
     ) -> None:
         teacher, normalizer, meta = EDMTeacher.denoiser_from_checkpoint(teacher_checkpoint)
@@ -50,7 +53,7 @@ class ConsistencyStudent(TransitionModule):
                     f"the teacher checkpoint {teacher_checkpoint!r} has {name}={meta[name]} but the data has {given}: "
                     "train the teacher on this dataset"
                 )
-        super().__init__(meta["state_dim"], meta["action_dim"], normalizer.stats())
+        super().__init__(meta["state_dim"], meta["action_dim"], normalizer.stats(), action_low, action_high)
         if loss_weighting not in ("edm", "uniform"):
             raise ValueError(f"loss_weighting must be 'edm' or 'uniform', got {loss_weighting!r}")
         if deploy_weights not in ("target", "online"):
@@ -83,9 +86,6 @@ class ConsistencyStudent(TransitionModule):
         if self.forward_model is not None:
             self.forward_model.eval()
         return self
-
-    def on_fit_start(self) -> None:
-        pass  # the normaliser comes from the teacher: the student must see actions in the teacher's scale
 
     def weight(self, sigma: Tensor) -> Tensor:
         if self.hparams.loss_weighting == "uniform":

@@ -51,9 +51,11 @@ class EDMTeacher(TransitionModule):
         cosine_schedule: bool = True,
         val_sigmas: Sequence[float] = (0.01, 0.1, 0.5, 2.0, 10.0),
         val_sample_steps: int = 18,  # EDM's default Heun grid for sample-quality checks
+        action_low: Sequence[float] | None = None,  # the env's action bounds, which the copilot clips to; default: those in
+        action_high: Sequence[float] | None = None,  # normalizer_stats (the CLI links the dataset's), else datamodule.action_bounds
         cond_mixture_gamma: float | None = None,  # deprecated 0.1 name of state_only_weight (old configs / checkpoints)
     ) -> None:
-        super().__init__(state_dim, action_dim, normalizer_stats)
+        super().__init__(state_dim, action_dim, normalizer_stats, action_low, action_high)
         if sigma_sampling not in ("lognormal", "grid"):
             raise ValueError(f"sigma_sampling must be 'lognormal' or 'grid', got {sigma_sampling!r}")
         state_only_weight = renamed_argument(state_only_weight, cond_mixture_gamma, "cond_mixture_gamma", "state_only_weight")

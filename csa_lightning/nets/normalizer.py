@@ -3,11 +3,17 @@
 States are standardised (mean / std over the training split); actions are min-max scaled to
 [-1, 1] over the data (public CSA code) and clipped to the env's action bounds on the way out.
 All statistics are buffers, so `state_dict()` carries them and a checkpoint needs no dataset.
+
+The clipping bounds (``action_low`` / ``action_high``) are the env's, never the data's range: an
+expert that used only part of the action box (e.g. [-0.63, 0.67] where the env allows [-1, 1])
+would otherwise confine every copilot output to that part. Unknown bounds are left open (+-inf:
+no clipping) with a warning that says where to pass them.
 """
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+import warnings
+from typing import Iterable, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -15,19 +21,53 @@ from torch import Tensor, nn
 STAT_KEYS = ("state_mean", "state_std", "delta_mean", "delta_std", "action_min", "action_max", "action_low", "action_high")
 
 
+NO_BOUNDS_HINT = (
+    "no action bounds given, so the copilot will not clip its actions (the data's range is never used: it "
+    "would confine the copilot to the box the expert happened to span). Pass the env's bounds: "
+    "compute_stats(..., action_low=..., action_high=...), a module's init args action_low / action_high "
+    "(e.g. EDMTeacher(..., action_low=[-1, -1], action_high=[1, 1])), or a datamodule attribute "
+    "action_bounds = (low, high)"
+)
+
+
+def check_action_bounds(
+    action_low: Sequence[float] | None, action_high: Sequence[float] | None, action_dim: int, where: str = "action bounds"
+) -> tuple[list[float], list[float]] | None:
+    """Both bounds as float lists of length `action_dim` with low < high, or None when both are None."""
+    if action_low is None and action_high is None:
+        return None
+    if action_low is None or action_high is None:
+        raise ValueError(f"{where}: give both action_low and action_high (got only one)")
+    low, high = [float(v) for v in action_low], [float(v) for v in action_high]
+    if len(low) != action_dim or len(high) != action_dim:
+        raise ValueError(f"{where}: action_low / action_high need {action_dim} values each (the action_dim), got {len(low)} and {len(high)}")
+    bad = [i for i, (lo, hi) in enumerate(zip(low, high)) if not lo < hi]
+    if bad:
+        raise ValueError(f"{where}: action_low must be below action_high in every dimension; not in {bad} ({low} vs {high})")
+    return low, high
+
+
 def compute_stats(
     observation: Tensor,
     action: Tensor,
     next_observation: Tensor,
-    action_low: Iterable[float] | None = None,
-    action_high: Iterable[float] | None = None,
+    action_low: Sequence[float] | None = None,
+    action_high: Sequence[float] | None = None,
 ) -> dict[str, list[float]]:
-    """Statistics of a batch of transitions, as plain lists (they go into hparams and YAML)."""
+    """Statistics of a batch of transitions, as plain lists (they go into hparams and YAML).
+
+    `action_low` / `action_high` are the env's action bounds (`EnvSpec.action_low` / `action_high`,
+    a dataset's metadata.json): what the copilot clips its outputs to. Without them the bounds are
+    +-inf (no clipping) and a warning says where to pass them; they are never the data's min / max.
+    """
     observation, action, next_observation = observation.double(), action.double(), next_observation.double()
     delta = next_observation - observation
     a_min, a_max = action.amin(0), action.amax(0)
-    low = torch.as_tensor(list(action_low), dtype=torch.float64) if action_low is not None else a_min
-    high = torch.as_tensor(list(action_high), dtype=torch.float64) if action_high is not None else a_max
+    bounds = check_action_bounds(action_low, action_high, action.shape[-1], "compute_stats")
+    if bounds is None:
+        warnings.warn(NO_BOUNDS_HINT, UserWarning, stacklevel=2)
+        bounds = ([float("-inf")] * action.shape[-1], [float("inf")] * action.shape[-1])
+    low, high = (torch.as_tensor(b, dtype=torch.float64) for b in bounds)
     return {
         "state_mean": observation.mean(0).tolist(),
         "state_std": observation.std(0).clamp_min(1e-2).tolist(),  # floor: near-constant dims (leg contacts) must not explode
@@ -74,6 +114,12 @@ class Normalizer(nn.Module):
 
     def stats(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in STAT_KEYS}
+
+    def set_action_bounds(self, action_low: Sequence[float], action_high: Sequence[float]) -> None:
+        """Replace the clipping bounds (an explicit argument wins over the ones in the statistics)."""
+        low, high = check_action_bounds(action_low, action_high, self.action_dim, "Normalizer.set_action_bounds")
+        self.action_low.copy_(torch.as_tensor(low))
+        self.action_high.copy_(torch.as_tensor(high))
 
     def normalize_state(self, state: Tensor) -> Tensor:
         return (state - self.state_mean) / self.state_std

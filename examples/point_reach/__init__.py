@@ -1,0 +1,1 @@
+"""PointReach: a goal-hidden 2-D reaching task (see README.md)."""
