@@ -61,7 +61,7 @@ train_expert:                  # python -m csa_lightning train-expert --config c
   total_frames: 5000000
   num_envs: 8                  # physx_cpu: a list of single envs stepped in one process
   # PlugCharger-v1 has no dense reward in ManiSkill: ours (charger_dense_reward in csa_lightning/envs/maniskill.py)
-  env_kwargs: {reward_mode: normalized_dense, max_episode_steps: 300}
+  env_kwargs: {reward_mode: normalized_dense}   # the time limit is data.env_kwargs'
   hidden_sizes: [256, 256]
   lr: 3.0e-4                   # Schulman et al. 2017 / TorchRL PPO example
   discount: 0.99               # TorchRL's gamma

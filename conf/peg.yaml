@@ -60,7 +60,7 @@ train_expert:                  # python -m csa_lightning train-expert --config c
   out_dir: "{run_dir}/expert_sac"
   total_frames: 3000000        # ManiSkill's state SAC baselines train peg for millions of steps (GPU-parallel)
   num_envs: 8                  # physx_cpu: a list of single envs stepped in one process
-  env_kwargs: {reward_mode: normalized_dense, max_episode_steps: 200}   # ManiSkill's own dense reward, paper time limit
+  env_kwargs: {reward_mode: normalized_dense}   # ManiSkill's own dense reward; the time limit is data.env_kwargs'
   hidden_sizes: [256, 256]     # ManiSkill / maniskill2-learn SAC: 2x256
   batch_size: 256              # Haarnoja et al. 2018
   lr: 3.0e-4

@@ -284,6 +284,8 @@ class Pipeline:
         settings.update(overrides)
         settings.setdefault("env", self.task.env)
         settings.setdefault("seed", self.seed)
+        if settings["env"] == self.task.env:  # the task's kwargs (time limit ...) under the RL-only ones (reward_mode ...)
+            settings["env_kwargs"] = {**self.task.env_kwargs, **(settings.get("env_kwargs") or {})}
         return settings
 
     def resolved(self) -> dict[str, Any]:
