@@ -30,6 +30,7 @@ STREAMS: dict[str, int] = {
     "calibration": 4,  # surrogate eps calibration
     "rl_train": 5,  # RL expert training episodes
     "rl_eval": 6,  # RL expert evaluation episodes
+    "play": 7,  # human play sessions and the scripted human's (csa_lightning/human); the last index STREAM_BITS = 3 allows
 }
 STREAM_BITS, SEED_BITS, EPISODE_BITS = 3, 9, 20
 MAX_PIPELINE_SEED = 2**SEED_BITS - 1  # 511

@@ -17,6 +17,7 @@ LARGEST = {
     "calibration": 100,
     "rl_train": 3_000_000 // 50,  # 3M env steps of episodes >= 50 steps
     "rl_eval": 300,
+    "play": 10_000,  # human sessions (~20 s an episode: 10K episodes is ~55 hours of flying per pipeline seed)
 }
 
 

@@ -4,6 +4,12 @@ Runs on rank zero at every validation (the trainer's `check_val_every_n_epoch` s
 the checkpoint monitor always sees a fresh score); the score used to pick the best
 checkpoint (`charts/rollout_success`: mean over pilots of the success at each pilot's best alpha,
 for CSA) is broadcast so that every rank's ModelCheckpoint sees it.
+
+Videos (`video`, default on where the env renders on a CPU: the lander; off on ManiSkill, where
+nothing renders without a GPU): every `video_every`-th validation logs one rendered episode per
+pilot and alpha, flown with CSA (CSA-dagger if only that runs), with the pilot's and the copilot's
+action arrows, to TensorBoard (`video/<pilot>/<variant>/alpha_<a>`; an animated GIF, or a frame
+strip for loggers without a file writer). The episode is the callback stream's first.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from csa_lightning.seeds import derived_seed, episode_seeds
 from csa_lightning.tasks import Task
 
 SCORE = "charts/rollout_success"
+VIDEO_ENVS = frozenset({"lander"})  # envs whose frames render on a CPU (gymnasium's pygame renderer)
 
 
 class RolloutCallback(Callback):
@@ -39,6 +46,11 @@ class RolloutCallback(Callback):
         seed: int | None = None,  # default: the pipeline seed (seed_everything, PL_GLOBAL_SEED)
         env_kwargs: dict[str, Any] | None = None,
         expert_kwargs: dict[str, Any] | None = None,
+        video: bool | None = None,  # default: on for envs that render on a CPU (VIDEO_ENVS: the lander), off elsewhere
+        video_every: int = 1,  # every validation (the demo student validates twice in 2000 steps)
+        video_max_steps: int = 400,  # 8 s at 50 FPS: the heuristic lands in ~250-400 steps; a hovering copilot is cut there
+        video_stride: int = 2,  # render every 2nd step: 25 FPS, real time, half the encoding
+        video_scale: float = 0.5,  # 300 x 200 frames: ~0.3 MB per GIF in the event file
     ) -> None:
         super().__init__()
         self.env_name, self.expert_name = env, expert
@@ -52,6 +64,12 @@ class RolloutCallback(Callback):
         self._env = None
         self._expert = None
         self._surrogate: dict[str, dict[str, float]] = {}
+        if video_every < 1 or video_max_steps < 1 or video_stride < 1 or not 0.0 < video_scale <= 1.0:
+            raise ValueError("RolloutCallback: video_every, video_max_steps and video_stride must be >= 1 and video_scale in (0, 1]")
+        self.video, self.video_every, self.video_max_steps = video, int(video_every), int(video_max_steps)
+        self.video_stride, self.video_scale = int(video_stride), float(video_scale)
+        self._video_env = None
+        self._validations = 0
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         """Fill what the config left out from the datamodule's task record (the pipeline's task)."""
@@ -72,6 +90,10 @@ class RolloutCallback(Callback):
             self.alphas = list(defaults.alphas)
         if not self.alphas or not all(0.0 < a <= 1.0 for a in self.alphas):
             raise ValueError(f"RolloutCallback.alphas must be a non-empty list in (0, 1], got {self.alphas}")
+        if self.video is None:
+            self.video = self.env_name in VIDEO_ENVS
+        elif self.video and self.env_name not in VIDEO_ENVS:
+            raise ValueError(f"RolloutCallback.video: {self.env_name!r} does not render on a CPU; videos work on {sorted(VIDEO_ENVS)}")
 
     def _task(self, trainer: L.Trainer) -> Task:
         """The datamodule's task record; a datamodule with only a dataset `metadata` dict (env,
@@ -152,6 +174,9 @@ class RolloutCallback(Callback):
             for logger in trainer.loggers:
                 logger.log_metrics({k: v for k, v in metrics.items() if k != SCORE}, step=trainer.global_step)
             self._log_figure(trainer)
+            self._validations += 1
+            if self.video and (self._validations - 1) % self.video_every == 0:
+                self.log_videos(trainer, pl_module)
         score = trainer.strategy.broadcast(score, src=0)
         pl_module.log(SCORE, float(score[0]), prog_bar=True, rank_zero_only=False, sync_dist=False)
 
@@ -177,3 +202,32 @@ class RolloutCallback(Callback):
         fig.tight_layout()
         experiment.add_figure("charts/success_vs_alpha", fig, global_step=trainer.global_step)
         plt.close(fig)
+
+    def log_videos(self, trainer: L.Trainer, pl_module: L.LightningModule) -> int:
+        """One rendered episode per pilot and alpha (CSA, else CSA-dagger) to TensorBoard; the count logged."""
+        experiment = getattr(trainer.logger, "experiment", None)
+        if experiment is None:
+            return 0
+        from csa_lightning.human.video import log_video, rollout_frames
+
+        self._setup()
+        if self._video_env is None:
+            self._video_env = make_batched_env(self.env_name, 1, render_mode="rgb_array", **(self.env_kwargs or {}))
+        dagger = next((d for d in self.dagger if not d or getattr(pl_module, "forward_model", None) is not None), None)
+        if dagger is None:
+            return 0
+        was_training = pl_module.training
+        pl_module.eval()
+        copilot, variant, spec, logged = pl_module.as_copilot(dagger=dagger), CSA_DAGGER if dagger else CSA, self._video_env.spec, 0
+        fps = 50.0 / self.video_stride  # the lander's 50 FPS (gymnasium lunar_lander.FPS)
+        for pilot_name, eps in self.pilots.items():
+            pilot = make_pilot(pilot_name, self._expert, eps, spec.action_low, spec.action_high)
+            for alpha in self.alphas:
+                frames, outcome = rollout_frames(self._video_env, pilot, copilot, alpha, self.episode_seeds[0],
+                                                 derived_seed("pilot", "callback-video", self.pipeline_seed, pilot_name),
+                                                 self.video_max_steps, self.video_stride, self.video_scale,
+                                                 f"{pilot_name} (eps {eps:g}) + {variant}, alpha {alpha:g}")
+                log_video(experiment, f"video/{pilot_name}/{variant}/alpha_{alpha:g}", frames, trainer.global_step, fps)
+                logged += 1
+        pl_module.train(was_training)
+        return logged

@@ -22,7 +22,7 @@ from csa_lightning.tasks import Task
 PAPER_SEEDS, PAPER_EPISODES, SELECTION_SEEDS = 10, 30, 2
 NONE = "none"
 PLAN_KEYS = {"pilots", "pilot_names", "copilots", "alphas", "seeds", "episodes_per_seed", "selection_seeds",
-             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep"}
+             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep", "pilot_kwargs"}
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,8 @@ class EvaluationPlan:
     out_dir: str
     pipeline_seed: int = 0
     pilots: Mapping[str, float] = field(default_factory=dict)  # name -> flaw eps; default task.eps
+    # name -> options of a pilot that needs more than eps, e.g. {"recorded": {"sessions": [<play session>, ...]}}
+    pilot_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     copilots: Sequence[str] = ("none", "csa", "csa-dagger")
     alphas: Sequence[float] = ()  # default task.alphas
     seeds: Sequence[int] = tuple(range(PAPER_SEEDS))
@@ -49,6 +51,7 @@ class EvaluationPlan:
     def __post_init__(self) -> None:
         pilots = dict(self.pilots) or dict(self.task.eps)
         object.__setattr__(self, "pilots", {str(k): float(v) for k, v in pilots.items()})
+        object.__setattr__(self, "pilot_kwargs", _pilot_kwargs(self.pilot_kwargs))
         object.__setattr__(self, "alphas", tuple(sorted({float(a) for a in (self.alphas or self.task.alphas)})))
         object.__setattr__(self, "copilots", tuple(self.copilots))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
@@ -73,9 +76,20 @@ def _blocks(what: str, value: Any) -> tuple[int, ...]:
     raise ValueError(f"{what} must be a count or a list of seed indices, got {value!r}")
 
 
+def _pilot_kwargs(value: Any) -> dict[str, dict[str, Any]]:
+    """pilot name -> a plain dict of its options (JSON-able: the plan travels to worker processes)."""
+    if not isinstance(value, Mapping) or not all(isinstance(v, Mapping) for v in value.values()):
+        raise ValueError(f"pilot_kwargs must map pilot names to option mappings, e.g. {{recorded: {{sessions: [...]}}}}, got {value!r}")
+    return {str(k): dict(v) for k, v in value.items()}
+
+
 def validate(plan: EvaluationPlan) -> None:
     if not plan.pilots:
         raise ValueError(f"no pilots to evaluate: set evaluate.pilots (no default eps for env {plan.task.env!r})")
+    stray = sorted(set(plan.pilot_kwargs) - set(plan.pilots))
+    if stray:
+        raise ValueError(f"pilot_kwargs names pilot(s) {stray} that are not evaluated ({sorted(plan.pilots)}): "
+                         "add them to pilots (with an eps) or drop their pilot_kwargs")
     if not plan.seeds:
         raise ValueError("the evaluation needs at least one reported seed")
     for what, values in (("seeds", plan.seeds), ("selection_seeds", plan.selection_seeds)):
@@ -105,6 +119,9 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
         if missing:
             raise SystemExit(f"pilot(s) {missing} have no eps in {where}.pilots ({sorted(pilots)})")
         pilots = {p: pilots[p] for p in settings["pilot_names"]}
+    pilot_kwargs = settings.get("pilot_kwargs") or {}
+    if settings.get("pilot_names") and isinstance(pilot_kwargs, Mapping):  # the options of pilots left out go with them
+        pilot_kwargs = {p: kw for p, kw in pilot_kwargs.items() if p in pilots}
     if settings.get("env_kwargs"):
         task = Task(**{**task.to_dict(), "env_kwargs": settings["env_kwargs"]})
     kwargs: dict[str, Any] = {}
@@ -120,6 +137,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
             out_dir=str(settings["out_dir"]),
             pipeline_seed=int(pipeline_seed),
             pilots=pilots,
+            pilot_kwargs=pilot_kwargs,
             copilots=canonical_names(tuple(settings.get("copilots") or ("none", "csa", "csa-dagger"))),
             alphas=tuple(float(a) for a in settings.get("alphas") or ()),
             checkpoints=dict(checkpoints),

@@ -74,7 +74,8 @@ class UnitRunner:
         self.copilots.setdefault(NONE, NoCopilot(spec.state_dim, spec.action_dim))
         self.expert = plan.task.make_expert()
         self.env = plan.task.make_env(plan.episodes_per_seed)
-        self.pilots = {name: make_pilot(name, self.expert, eps, spec.action_low, spec.action_high) for name, eps in plan.pilots.items()}
+        self.pilots = {name: make_pilot(name, self.expert, eps, spec.action_low, spec.action_high, **plan.pilot_kwargs.get(name, {}))
+                       for name, eps in plan.pilots.items()}
 
     def run(self, unit: Unit) -> RolloutResult:
         copilot = self.copilots[unit.copilot]
@@ -248,6 +249,7 @@ def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequen
         "env_kwargs": dict(plan.task.env_kwargs),
         "pipeline_seed": int(plan.pipeline_seed),
         "pilots": dict(plan.pilots),
+        "pilot_kwargs": dict(plan.pilot_kwargs),
         "copilots": {name: {"class": type(copilots[name]).__name__, "extra_calls_per_act": copilots[name].extra_calls(max(plan.alphas, default=0.0))} for name in names},
         "alphas": list(plan.alphas),
         "mode": "full_sweep" if plan.full_sweep or not select else "table",

@@ -6,11 +6,14 @@ One interface for callbacks, evaluation and scripts: `reset(num_envs, seed)` the
   * laggy  : with probability eps repeat the pilot's previous action, else a fresh expert action.
   * noised : expert action + N(0, eps^2), clipped to the action bounds.
   * slow   : (1 - eps) * expert action.
+  * recorded : a person's recorded play sessions, replayed by nearest neighbour over (state, goal)
+               (pilots/recorded.py; needs ``sessions``, eps unused).
 """
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+import inspect
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -124,14 +127,31 @@ class SlowPilot(Pilot):
 
 
 _PILOTS: dict[str, type[Pilot]] = {"expert": Pilot, "noisy": NoisyPilot, "laggy": LaggyPilot, "noised": NoisedPilot, "slow": SlowPilot}
+# Pilots imported on first use (module, class): the recorded pilot reads play sessions (csa_lightning.human).
+_LAZY_PILOTS: dict[str, tuple[str, str]] = {"recorded": ("csa_lightning.pilots.recorded", "RecordedPilot")}
 
 
-def make_pilot(name: str, expert: TensorDictModule, eps: float, action_low: Sequence[float], action_high: Sequence[float]) -> Pilot:
-    try:
-        cls = _PILOTS[name]
-    except KeyError:
-        raise ValueError(f"unknown pilot {name!r}; known: {sorted(_PILOTS)}") from None
-    return cls(expert, eps, action_low, action_high)
+def _pilot_class(name: str) -> type[Pilot]:
+    if name in _PILOTS:
+        return _PILOTS[name]
+    if name in _LAZY_PILOTS:
+        import importlib
+
+        module, cls = _LAZY_PILOTS[name]
+        return getattr(importlib.import_module(module), cls)
+    raise ValueError(f"unknown pilot {name!r}; known: {sorted({*_PILOTS, *_LAZY_PILOTS})}")
+
+
+def make_pilot(name: str, expert: TensorDictModule, eps: float, action_low: Sequence[float], action_high: Sequence[float],
+               **kwargs: Any) -> Pilot:
+    """Pilot `name`; `kwargs` are the options of pilots that need more than eps (`evaluate.pilot_kwargs`,
+    e.g. the recorded pilot's ``sessions``)."""
+    cls = _pilot_class(name)
+    allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "expert", "eps", "action_low", "action_high"}
+    unknown = sorted(set(kwargs) - allowed)
+    if unknown:
+        raise ValueError(f"pilot {name!r} takes no option(s) {unknown} (pilot_kwargs); its options: {sorted(allowed) or 'none'}")
+    return cls(expert, eps, action_low, action_high, **kwargs)
 
 
 __all__ = ["DEFAULT_ALPHAS", "DEFAULT_EPS", "PAPER_EPS", "PILOT_NAMES", "LaggyPilot", "NoisedPilot", "NoisyPilot", "Pilot", "SlowPilot", "make_pilot"]
