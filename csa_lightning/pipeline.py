@@ -178,6 +178,7 @@ class Pipeline:
             "--data.env_kwargs", json.dumps(dict(task.env_kwargs)),
             "--data.expert", task.expert,
             "--data.expert_kwargs", json.dumps(dict(task.expert_kwargs)),
+            "--data.pilot_eps", json.dumps(dict(task.eps)),
             "--trainer.logger.init_args.save_dir", str(staging_root(self.run_dir)),
             *self.upstream_args(name, own),
             *self.periodic_checkpoint_args(name),

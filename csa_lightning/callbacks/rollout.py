@@ -82,10 +82,10 @@ class RolloutCallback(Callback):
         if self.expert_kwargs is None:
             self.expert_kwargs = dict(task.expert_kwargs) if same_expert else {}
         defaults = Task(env=self.env_name)
-        if self.pilots is None:
-            if not defaults.eps:
-                raise ValueError(f"no default pilot eps for env {self.env_name!r}: set RolloutCallback.pilots")
-            self.pilots = dict(defaults.eps)
+        if self.pilots is None:  # the task's default eps (pilots.DEFAULT_EPS), else the task record's (a user's task)
+            self.pilots = dict(defaults.eps) or (dict(task.eps) if same_env else {})
+            if not self.pilots:
+                raise ValueError(f"no default pilot eps for env {self.env_name!r}: set RolloutCallback.pilots or evaluate.pilots")
         if self.alphas is None:
             self.alphas = list(defaults.alphas)
         if not self.alphas or not all(0.0 < a <= 1.0 for a in self.alphas):

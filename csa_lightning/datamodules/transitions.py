@@ -58,6 +58,7 @@ class TransitionDataModule(L.LightningDataModule):
         env_kwargs: dict[str, Any] | None = None,  # default: those the dataset was collected with
         expert: str | None = None,  # default: the expert that collected the dataset
         expert_kwargs: dict[str, Any] | None = None,
+        pilot_eps: dict[str, float] | None = None,  # the task's surrogate eps (the pipeline's evaluate.pilots)
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -94,7 +95,7 @@ class TransitionDataModule(L.LightningDataModule):
             raise ValueError(f"the dataset at {str(self.path)!r} is for env {meta.get('env')!r}: set data.expert for env {env!r}")
         same_expert = same_env and expert == meta.get("expert")
         expert_kwargs = hp.expert_kwargs if hp.expert_kwargs is not None else (meta.get("expert_kwargs") or {} if same_expert else {})
-        return Task(env=env, env_kwargs=env_kwargs, expert=expert, expert_kwargs=expert_kwargs)
+        return Task(env=env, env_kwargs=env_kwargs, expert=expert, expert_kwargs=expert_kwargs, eps=hp.pilot_eps)
 
     @property
     def state_dim(self) -> int:

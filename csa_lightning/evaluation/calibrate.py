@@ -40,6 +40,7 @@ def calibrate(
     out_dir: str,
     threshold: float = 50.0,
     batch_size: int = 100,
+    pilot_kwargs: Mapping[str, Mapping[str, Any]] | None = None,
     progress: bool = True,
 ) -> dict:
     """Sweep each surrogate's eps; write calibration.json + calibration.png into out_dir; print the eps per pilot."""
@@ -62,7 +63,7 @@ def calibrate(
             for name in pilots:
                 curve: dict[str, list] = {"eps": grid, "success": [], "crash": [], "timeout": [], "return": []}
                 for eps in grid:
-                    pilot = make_pilot(name, expert, eps, spec.action_low, spec.action_high)
+                    pilot = make_pilot(name, expert, eps, spec.action_low, spec.action_high, **dict((pilot_kwargs or {}).get(name, {})))
                     results = []
                     for j, chunk in enumerate(chunks):
                         bar.set_postfix_str(f"{name} eps={eps:g}")

@@ -8,7 +8,7 @@ from typing import Any, Mapping
 from csa_lightning.evaluation.plan import EvaluationPlan
 from csa_lightning.tasks import Task
 
-CALIBRATE_KEYS = {"pilots", "eps_grid", "episodes", "threshold", "env_kwargs", "out_dir"}
+CALIBRATE_KEYS = {"pilots", "eps_grid", "episodes", "threshold", "env_kwargs", "out_dir", "pilot_kwargs"}
 
 
 def run_evaluation(plan: EvaluationPlan, progress: bool = True) -> list[dict[str, Any]]:
@@ -39,4 +39,5 @@ def run_calibration(task: Task, seed: int, settings: Mapping[str, Any]) -> dict[
         seed=seed,
         out_dir=str(settings["out_dir"]),
         threshold=float(settings.get("threshold", 50.0)),
+        pilot_kwargs=settings.get("pilot_kwargs"),
     )
