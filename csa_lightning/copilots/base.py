@@ -4,7 +4,10 @@ Input handling lives here so that every copilot (CSA, CSA-dagger, the EDM teache
 baseline, none) validates the same way: one state or a batch, numpy or torch in, the same kind
 and shape out. Subclasses implement `_act` on float32 tensors [B, S], [B, A] in raw units.
 
-Guarantees of `act` (checked here, once):
+The checks themselves live in the torch-free `csa_lightning.validation` (numpy arrays go through
+`validation.guarded_act`, the very function the ONNX runtime `csa_lightning.runtime.OnnxCopilot`
+calls), so a copilot and its exported graph accept and reject the same inputs with the same messages.
+Guarantees of `act` (checked once, see `csa_lightning.validation`):
 * alpha is a real number in [0, 1] (not a bool, a string or NaN): TypeError / ValueError otherwise;
 * inputs are cast to float32 first and checked for NaN / inf after the cast, so a float64 value beyond
   float32's range (1e39) is caught as such instead of turning into inf inside the network;
@@ -16,7 +19,6 @@ Guarantees of `act` (checked here, once):
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
@@ -26,22 +28,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from csa_lightning import validation
+from csa_lightning.validation import FLOAT32_MAX, check_alpha
+
 ArrayLike = TypeVar("ArrayLike", np.ndarray, Tensor)
 K = TypeVar("K", bound=Hashable)
 V = TypeVar("V")
 
-FLOAT32_MAX = float(np.finfo(np.float32).max)
-
-
-def check_alpha(alpha: Any) -> float:
-    """alpha as a float in [0, 1]; TypeError for bools, strings and other non-reals, ValueError for NaN / out of range."""
-    if type(alpha) is not float:  # the hot path (a plain float) skips the isinstance checks
-        if isinstance(alpha, (bool, np.bool_)) or not isinstance(alpha, numbers.Real):
-            raise TypeError(f"alpha must be a real number in [0, 1], got {type(alpha).__name__} {alpha!r}")
-        alpha = float(alpha)
-    if not 0.0 <= alpha <= 1.0:  # also False for NaN
-        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
-    return alpha
+__all__ = ["FLOAT32_MAX", "Copilot", "LRUCache", "NoCopilot", "all_finite", "check_alpha"]
 
 
 def all_finite(x: Tensor) -> bool:
@@ -93,65 +87,59 @@ class Copilot(ABC):
         """Other network calls per `act` (the forward model of CSA-dagger)."""
         return 0
 
-    @torch.no_grad()
     def act(self, state: ArrayLike, user_action: ArrayLike, alpha: float) -> ArrayLike:
         """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it."""
+        if isinstance(user_action, np.ndarray):  # a rollout: numpy in, numpy out
+            if isinstance(state, Tensor):
+                state = state.detach().cpu().numpy()
+            return validation.guarded_act(self._act_numpy, state, user_action, alpha, self.state_dim, self.action_dim, self.name)
         alpha = check_alpha(alpha)
-        is_numpy = isinstance(user_action, np.ndarray)
-        if not is_numpy and not isinstance(user_action, Tensor):
-            raise TypeError(f"user_action must be a numpy array or a torch tensor, got {type(user_action).__name__}")
+        if not isinstance(user_action, Tensor):
+            raise validation.type_error(user_action, "a numpy array or a torch tensor")
+        with torch.no_grad():
+            return self._act_tensor(state, user_action, alpha)
+
+    def _act_numpy(self, state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
+        """`_act` on validated float32 arrays (the `validation.ArrayAct` that `guarded_act` calls);
+        subclasses with a leaner path (the scripted CSA graph) override it."""
+        s, a = torch.from_numpy(state), torch.from_numpy(user_action)
+        if self.device.type != "cpu":
+            s, a = s.to(self.device), a.to(self.device)
+        with torch.no_grad():
+            return self._act(s, a, alpha).cpu().numpy()
+
+    def _act_tensor(self, state: Any, user_action: Tensor, alpha: float) -> Tensor:
+        """The torch-tensor path of `act`: the same checks as `validation.guarded_act`, as tensor reductions."""
         s = self._as_batch(state, self.state_dim, "state")
         a = self._as_batch(user_action, self.action_dim, "user_action")
         if s.shape[0] != a.shape[0]:
-            raise ValueError(f"state has batch size {s.shape[0]} but user_action has {a.shape[0]}")
+            raise validation.batch_size_error(s.shape[0], a.shape[0])
+        dtype = _float_dtype(user_action)
         if alpha == 0.0:  # the inputs are finite (checked above)
-            return user_action.copy() if is_numpy else a.reshape(tuple(user_action.shape)).to(device=user_action.device, dtype=_float_dtype(user_action))
+            return a.reshape(tuple(user_action.shape)).to(device=user_action.device, dtype=dtype)
         out = self._act(s, a, alpha)
         if out.shape != user_action.shape:
             out = out.reshape(tuple(user_action.shape))
-        if is_numpy:
-            result = out.cpu().numpy().astype(user_action.dtype if user_action.dtype.kind == "f" else np.float32, copy=False)
-            if not np.isfinite(result).all():
-                self._raise_non_finite_output(s, a, alpha, torch.from_numpy(result))
-            return result
-        result = out.to(device=user_action.device, dtype=_float_dtype(user_action))
+        result = out.to(device=user_action.device, dtype=dtype)
         if not all_finite(result):
-            self._raise_non_finite_output(s, a, alpha, result)
+            validation.raise_non_finite_output(self.name, s.cpu().numpy(), a.cpu().numpy(), alpha, result.cpu().numpy())
         return result
 
     def _as_batch(self, x: Any, dim: int, what: str) -> Tensor:
         """x as a float32 [B, dim] tensor on this copilot's device; cast first, then checked for NaN / inf."""
-        if isinstance(x, np.ndarray):  # checked in numpy: cheaper than a torch reduction at batch 1
-            arr = x.reshape(1, -1) if x.ndim == 1 else x
-            if arr.ndim != 2 or arr.shape[-1] != dim:
-                raise ValueError(f"{what} must have shape [{dim}] or [batch, {dim}], got {tuple(x.shape)}")
-            if arr.dtype != np.float32:
-                with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, with the row
-                    arr = arr.astype(np.float32)
-            if not np.isfinite(arr).all():
-                _raise_non_finite_input(what, x.reshape(arr.shape), arr)
-            t = torch.from_numpy(np.ascontiguousarray(arr))
+        if isinstance(x, np.ndarray):
+            t = torch.from_numpy(validation.as_batch(x, dim, what))
             return t if self.device.type == "cpu" else t.to(self.device)
         t = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+        shape = tuple(t.shape)
         if t.ndim == 1:
             t = t.unsqueeze(0)
         if t.ndim != 2 or t.shape[-1] != dim:
-            raise ValueError(f"{what} must have shape [{dim}] or [batch, {dim}], got {tuple(t.shape)}")
+            raise validation.shape_error(what, dim, shape)
         if not all_finite(t):
             original = x.detach().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x)
-            _raise_non_finite_input(what, original.reshape(t.shape), t.cpu().numpy())
+            validation.raise_non_finite_input(what, original.reshape(t.shape), t.cpu().numpy())
         return t
-
-    def _raise_non_finite_output(self, state: Tensor, user_action: Tensor, alpha: float, out: Tensor) -> None:
-        """The inputs were finite but the output is not: name the rows and the inputs they held."""
-        bad = (~torch.isfinite(out.reshape(state.shape[0], -1))).any(-1).nonzero().flatten().tolist()
-        rows = "; ".join(f"row {i}: state {_short(state[i])}, user_action {_short(user_action[i])}" for i in bad[:3])
-        raise ValueError(
-            f"the {self.name} copilot produced a non-finite action at alpha={alpha:g} from finite inputs "
-            f"(rows {bad[:10]}; {rows}): such inputs are far outside the training data (max |state| "
-            f"{float(state[bad].abs().max()):.3g}, max |user_action| {float(user_action[bad].abs().max()):.3g}); "
-            "the copilot does not clip non-finite outputs"
-        )
 
     def reseed(self, seed: int) -> None:
         """Copilots that draw fresh noise (DDPM) reseed here, for reproducible evaluations."""
@@ -175,26 +163,6 @@ class Copilot(ABC):
 
 def _float_dtype(x: Tensor) -> torch.dtype:
     return x.dtype if x.is_floating_point() else torch.float32
-
-
-def _short(row: Tensor | np.ndarray) -> str:
-    values = row.tolist()
-    text = ", ".join(f"{v:.3g}" for v in values[:6])
-    return f"[{text}{', ...' if len(values) > 6 else ''}]"
-
-
-def _raise_non_finite_input(what: str, original: np.ndarray, cast: np.ndarray) -> None:
-    """NaN / inf in the input, or finite values beyond float32's range (they overflow on the cast)."""
-    bad_rows = np.flatnonzero(~np.isfinite(cast).all(-1)).tolist()
-    with np.errstate(invalid="ignore"):
-        overflow = np.isfinite(original) & ~np.isfinite(cast) if original.dtype.kind in "fiu" else np.zeros(cast.shape, bool)
-    if overflow.any():
-        row = int(np.flatnonzero(overflow.any(-1))[0])
-        raise ValueError(
-            f"{what} holds values beyond float32's range (|x| > {FLOAT32_MAX:.3g}; rows {bad_rows[:10]}, "
-            f"row {row}: {_short(original[row])}); the copilot computes in float32 and does not clip them"
-        )
-    raise ValueError(f"{what} contains NaN or inf (rows {bad_rows[:10]}); the copilot does not clip non-finite inputs")
 
 
 class NoCopilot(Copilot):

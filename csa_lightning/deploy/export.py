@@ -1,0 +1,291 @@
+"""`python -m csa_lightning export`: a student checkpoint as one ONNX graph for the torch-free runtime.
+
+    python -m csa_lightning export --checkpoint runs/lander/student.ckpt [--dagger] --format onnx --out copilot.onnx
+    python -m csa_lightning export --checkpoint runs/lander/student.ckpt --alpha 0.69   # one alpha, faster
+
+The graph is `csa_lightning.copilots.csa.FoldedCSA.forward`: the normaliser, the consistency
+preconditioning, the student and (CSA-dagger) the forward model, the same algebra as the torch
+path's frozen graph. Inputs: state [B, S] and user_action [B, A] (float32, raw units, any B) and
+sigma [1]; output: action [B, A], clipped to the env's bounds.
+
+Why sigma is an input (not alpha, not an embedded alpha table): one graph serves every alpha in
+[0, 1] exactly, as the torch path does (a table would restrict alpha to a grid or interpolate, and
+break parity between grid points); sigma(alpha) is three floats of arithmetic whose parameters
+(sigma_min, sigma_max, rho) are in the metadata, which `csa_lightning.runtime.OnnxCopilot` applies;
+and the runtime handles alpha = 0 (the identity, no clipping) before the graph is reached.
+The price: the graph recomputes what depends on sigma alone (c_skip, c_out, c_in, the time embedding;
+~30 of its ~55 nodes) at every call. `--alpha A` exports instead a graph for that one alpha, with those
+constants computed at export (inputs state and user_action only; ~24 nodes: act() ~1.4x faster at batch 1,
+bench/latency.py); the runtime then refuses any other alpha but 0.
+
+Metadata (ONNX metadata_props, keys `csa.*`, JSON values): format, copilot name, state / action dims,
+action bounds (null: unbounded), the normaliser statistics (the data's range), the sigma schedule,
+the SHA-256 of the training config (hyper-parameters and checkpoint metadata) and of the checkpoint
+file, library versions, and the export check: the exported graph against the torch copilot's eager
+path on inputs drawn from the normaliser's range (`--atol`, default 1e-5; the file is not written if
+it fails).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import io
+import json
+import logging
+import math
+import os
+import warnings
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from csa_lightning.atomic import atomic_write_bytes
+from csa_lightning.copilots.csa import CSACopilot
+from csa_lightning.modules.base import load_checkpoint
+from csa_lightning.runtime.onnx_copilot import FORMAT, METADATA_PREFIX
+from csa_lightning.versions import library_versions
+
+FORMATS = ("onnx",)
+DEFAULT_ATOL = 1e-5  # issue 12: max |onnx - torch| <= 1e-5 over the data's range
+CHECK_ALPHAS = (0.1, 0.5, 20 / 29, 1.0)  # 20/29: the public CSA code's level 9 of 30 (edm.alpha_to_sigma)
+CHECK_SAMPLES = 2048
+STATE_SPREAD = 3.0  # states drawn within mean +- 3 std of the training data
+EXPORT_BATCH = 2  # example batch for tracing: not 1, which torch.export would specialise
+DEPLOY_PACKAGES = ("onnx", "onnxruntime", "onnxscript")
+INPUT_NAMES, OUTPUT_NAMES = ("state", "user_action", "sigma"), ("action",)
+
+
+def sample_inputs(stats: Mapping[str, Sequence[float]], n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """n (state, user action) pairs from the data's range: states uniform in mean +- 3 std, actions
+    uniform in [action_min, action_max] (the min-max range the normaliser maps to [-1, 1])."""
+    rng = np.random.default_rng(seed)
+    mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
+    a_min, a_max = np.asarray(stats["action_min"]), np.asarray(stats["action_max"])
+    state = mean + STATE_SPREAD * std * rng.uniform(-1, 1, (n, mean.size))
+    action = a_min + (a_max - a_min) * rng.uniform(0, 1, (n, a_min.size))
+    return state.astype(np.float32), action.astype(np.float32)
+
+
+def _json(value: Any) -> str:
+    """JSON that every parser reads: non-finite floats (unbounded action limits) become null."""
+    def clean(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    return json.dumps(clean(value), sort_keys=True, default=str, allow_nan=False)
+
+
+def config_sha256(checkpoint: Mapping[str, Any]) -> str:
+    """SHA-256 of the training config: the Lightning hyper-parameters and the `csa` checkpoint metadata."""
+    config = {"hyper_parameters": dict(checkpoint.get("hyper_parameters", {})), "csa": checkpoint["csa"]}
+    return hashlib.sha256(_json(config).encode()).hexdigest()
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def versions() -> dict[str, str]:
+    out = library_versions()
+    for name in DEPLOY_PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def load_copilot(checkpoint_path: str | os.PathLike, dagger: bool) -> tuple[CSACopilot, dict[str, Any]]:
+    """The eager CSA / CSA-dagger copilot of a student checkpoint, and the raw checkpoint (for its config)."""
+    path = os.fspath(checkpoint_path)
+    checkpoint = load_checkpoint(path, "consistency_student")
+    if dagger and checkpoint["csa"].get("forward") is None:
+        raise ValueError(
+            f"{path!r} was distilled without a forward model, so it has no CSA-dagger to export: drop --dagger "
+            "(plain CSA), or distil the student with forward_checkpoint set (conf/stages/student.yaml)"
+        )
+    return CSACopilot.from_checkpoint(path, dagger=dagger, device="cpu", scripted=False), checkpoint
+
+
+class FixedAlpha(torch.nn.Module):
+    """`FoldedCSA.step` with the constants of one alpha as buffers: (state, user_action) -> action."""
+
+    def __init__(self, copilot: CSACopilot, alpha: float) -> None:
+        super().__init__()
+        self.folded = copilot.folded()
+        for i, value in enumerate(copilot.step_constants(alpha)):
+            self.register_buffer(f"constant_{i}", value.detach().clone())
+        self.count = i + 1
+
+    def forward(self, state: torch.Tensor, user_action: torch.Tensor) -> torch.Tensor:
+        return self.folded.step(state, user_action, *(getattr(self, f"constant_{i}") for i in range(self.count)))
+
+
+def to_onnx(copilot: CSACopilot, opset: int | None = None, alpha: float | None = None) -> Any:
+    """`FoldedCSA.forward` (sigma an input) or, with `alpha`, `FixedAlpha` as an onnx.ModelProto with a
+    dynamic batch dimension."""
+    state = torch.zeros(EXPORT_BATCH, copilot.state_dim)
+    action = torch.zeros(EXPORT_BATCH, copilot.action_dim)
+    batch = torch.export.Dim("batch")
+    if alpha is None:
+        module, args, names = copilot.folded(), (state, action, torch.full((1,), copilot.sigma(0.5))), INPUT_NAMES
+    else:
+        module, args, names = FixedAlpha(copilot, alpha).eval(), (state, action), INPUT_NAMES[:2]
+    dynamic = {"state": {0: batch}, "user_action": {0: batch}, "sigma": None}
+    exporter_log = logging.getLogger("torch.onnx")
+    level = exporter_log.level
+    exporter_log.setLevel(logging.ERROR)  # notes on optional ops (torchvision) are not the user's concern
+    try:
+        with warnings.catch_warnings(), torch.no_grad(), contextlib.redirect_stdout(io.StringIO()):  # its progress lines
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(
+                module, args, None, input_names=list(names), output_names=list(OUTPUT_NAMES),
+                dynamic_shapes={k: dynamic[k] for k in names}, opset_version=opset, dynamo=True, verbose=False, optimize=True,
+            )
+    finally:
+        exporter_log.setLevel(level)
+    return program.model_proto
+
+
+def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Sequence[float]], atol: float,
+                 alpha: float | None = None, samples: int = CHECK_SAMPLES) -> dict[str, Any]:
+    """max |onnx - torch eager| per alpha (CHECK_ALPHAS, or the one fixed `alpha`) on `samples` inputs from
+    the data's range; ValueError above `atol`."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    state, action = sample_inputs(stats, samples, seed=12)
+    errors = {}
+    for a in CHECK_ALPHAS if alpha is None else (alpha,):
+        reference = copilot.act(state, action, a)
+        feeds = {"state": state, "user_action": action}
+        if alpha is None:
+            feeds["sigma"] = np.array([copilot.sigma(a)], np.float32)
+        out = session.run(list(OUTPUT_NAMES), feeds)[0]
+        errors[f"{a:.6g}"] = float(np.abs(out - reference).max())
+    worst = max(errors.values())
+    if not worst <= atol:
+        raise ValueError(f"the exported graph differs from the torch copilot by {worst:.3g} > atol {atol:g} (per alpha: {errors}); not written")
+    reference = "CSACopilot " + ("eager (torch, unfolded)" if not copilot.scripted else "scripted (torch)")
+    return {"max_abs_error": worst, "per_alpha": errors, "samples": samples, "atol": atol, "reference": reference}
+
+
+def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], checkpoint: Mapping[str, Any] | None = None,
+                    checkpoint_path: str | None = None, alpha: float | None = None) -> dict[str, Any]:
+    """What goes into metadata_props (keys get the `csa.` prefix, values are JSON); the checkpoint
+    fields are null for a copilot built in memory (bench/latency.py)."""
+    n = copilot.normalizer
+    sigma_data = copilot.student.sigma_data
+    return {
+        "format": FORMAT,
+        "copilot": copilot.name,
+        "dagger": copilot.dagger,
+        "state_dim": copilot.state_dim,
+        "action_dim": copilot.action_dim,
+        "alpha": alpha,  # null: any alpha (sigma is an input); a number: the only alpha (and 0) this graph serves
+        "action_low": n.action_low.tolist(),
+        "action_high": n.action_high.tolist(),
+        "normalizer": n.stats(),
+        "sigma": {
+            "sigma_min": copilot.sigma_min, "sigma_max": copilot.sigma_max, "rho": copilot.rho, "sigma_data": sigma_data,
+            "alpha_to_sigma": "sigma = (sigma_max^(1/rho) + (1 - alpha) (sigma_min^(1/rho) - sigma_max^(1/rho)))^rho",
+        },
+        "inputs": {
+            "state": "float32 [batch, state_dim], raw units", "user_action": "float32 [batch, action_dim], raw units",
+            **({"sigma": "float32 [1]: alpha_to_sigma(alpha); alpha = 0 is the identity and must not reach the graph "
+                         "(the runtime returns user_action)"} if alpha is None else {}),
+        },
+        "outputs": {"action": "float32 [batch, action_dim], clipped to [action_low, action_high]"},
+        "config_sha256": config_sha256(checkpoint) if checkpoint is not None else None,
+        "checkpoint": os.path.basename(checkpoint_path) if checkpoint_path else None,
+        "checkpoint_sha256": file_sha256(checkpoint_path) if checkpoint_path else None,
+        "versions": versions(),
+        "opset": opset,
+        "export_check": dict(check),
+    }
+
+
+def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | None = None, atol: float = DEFAULT_ATOL,
+                   checkpoint: Mapping[str, Any] | None = None, checkpoint_path: str | None = None,
+                   alpha: float | None = None) -> dict[str, Any]:
+    """Export `copilot` (for every alpha, or for `alpha` only), check it against its torch eager path,
+    attach the metadata and write `out` atomically (nothing is written if the check fails); returns the metadata."""
+    import onnx
+
+    if alpha is not None and not 0.0 < alpha <= 1.0:
+        raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
+    model = to_onnx(copilot, opset, alpha)
+    check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha)
+    version = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), opset)
+    meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha)
+    del model.metadata_props[:]
+    for key, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = METADATA_PREFIX + key, _json(value)
+    inputs = "state, user_action, sigma" if alpha is None else f"state, user_action; alpha = {alpha:g}"
+    model.doc_string = f"csa_lightning {copilot.name} copilot: ({inputs}) -> action; see metadata csa.*"
+    onnx.checker.check_model(model)
+    atomic_write_bytes(out, model.SerializeToString())
+    return meta
+
+
+def export_onnx(checkpoint_path: str | os.PathLike, out: str | os.PathLike, dagger: bool = False, opset: int | None = None,
+                atol: float = DEFAULT_ATOL, alpha: float | None = None) -> dict[str, Any]:
+    """A student checkpoint (CSA, or CSA-dagger with `dagger`) as an ONNX file; returns its metadata."""
+    path = os.fspath(checkpoint_path)
+    copilot, checkpoint = load_copilot(path, dagger)
+    return export_copilot(copilot, out, opset, atol, checkpoint, path, alpha)
+
+
+def default_out(checkpoint: str, dagger: bool) -> str:
+    p = Path(checkpoint)
+    return str(p.with_name(p.stem + ("-dagger" if dagger else "") + ".onnx"))
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m csa_lightning export", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="ConsistencyStudent checkpoint (student.ckpt)")
+    p.add_argument("--dagger", action="store_true", help="CSA-dagger: put the checkpoint's forward model in the graph")
+    p.add_argument("--joint", action="store_true", help=argparse.SUPPRESS)  # deprecated 0.1 name of --dagger
+    p.add_argument("--format", choices=FORMATS, default="onnx")
+    p.add_argument("--out", help="output file (default: the checkpoint's name with .onnx, -dagger.onnx for --dagger)")
+    p.add_argument("--opset", type=int, default=None, help="ONNX opset (default: torch.onnx's; >= 17 for LayerNormalization)")
+    p.add_argument("--alpha", type=float, default=None,
+                   help="export for this one alpha in (0, 1] (constants folded in: act() ~1.4x faster at batch 1); default: every alpha")
+    p.add_argument("--atol", type=float, default=DEFAULT_ATOL, help="max |onnx - torch| allowed by the export check (default 1e-5)")
+    return p
+
+
+def main(args: Sequence[str] | None = None) -> None:
+    ns = parser().parse_args(None if args is None else list(args))
+    if ns.joint:
+        warnings.warn("--joint is deprecated and will be removed in the next release: use --dagger", DeprecationWarning, stacklevel=2)
+        print("warning: --joint is deprecated, use --dagger")
+    dagger = ns.dagger or ns.joint
+    if ns.opset is not None and ns.opset < 17:
+        raise SystemExit(f"--opset {ns.opset}: the graph uses LayerNormalization, which needs opset >= 17")
+    out = ns.out or default_out(ns.checkpoint, dagger)
+    try:
+        meta = export_onnx(ns.checkpoint, out, dagger=dagger, opset=ns.opset, atol=ns.atol, alpha=ns.alpha)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"export: {err}") from None
+    check = meta["export_check"]
+    served = "every alpha" if meta["alpha"] is None else f"alpha {meta['alpha']:g} only"
+    print(f"wrote {out}: {meta['copilot']} for {served} (state {meta['state_dim']}, action {meta['action_dim']}, opset {meta['opset']}), "
+          f"max |onnx - torch| = {check['max_abs_error']:.2g} over {check['samples']} inputs x {len(check['per_alpha'])} alphas")

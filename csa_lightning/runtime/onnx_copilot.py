@@ -1,0 +1,145 @@
+"""`OnnxCopilot`: an exported CSA / CSA-dagger graph behind the `Copilot.act` contract, numpy + onnxruntime only.
+
+The graph (`csa_lightning.deploy.export`) holds the normaliser, the consistency preconditioning, the
+student and, for CSA-dagger, the forward model; its inputs are state [B, S], user_action [B, A] and
+sigma [1], and its metadata (ONNX metadata_props, keys `csa.*`) the dims, the action bounds and the
+Karras schedule that maps alpha to sigma. Input checks, the alpha = 0 identity and the output check
+are `csa_lightning.validation.guarded_act`, the very code `Copilot.act` runs on numpy inputs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from csa_lightning import validation
+
+METADATA_PREFIX = "csa."
+FORMAT = 1  # csa.format written by csa_lightning.deploy.export
+DEFAULT_THREADS = 1  # batch-1 control: a thread pool costs more than it saves on a 256-wide MLP (bench/latency.py)
+
+
+def alpha_to_sigma(alpha: float, sigma_min: float, sigma_max: float, rho: float) -> float:
+    """`csa_lightning.diffusion.edm.alpha_to_sigma` without torch: the Karras level at t / T = alpha
+    (alpha = 0 is sigma_min, 1 is sigma_max). tests/test_export.py pins the two to each other."""
+    lo, hi = sigma_min ** (1.0 / rho), sigma_max ** (1.0 / rho)
+    return float((hi + (1.0 - alpha) * (lo - hi)) ** rho)
+
+
+def parse_metadata(props: Mapping[str, str], source: str = "the model") -> dict[str, Any]:
+    """The `csa.*` metadata_props as Python values (JSON-decoded), checked for the format this runtime reads."""
+    meta = {k[len(METADATA_PREFIX):]: json.loads(v) for k, v in props.items() if k.startswith(METADATA_PREFIX)}
+    if "format" not in meta:
+        raise ValueError(f"{source} has no csa.* metadata: export it with `python -m csa_lightning export --checkpoint <student.ckpt>`")
+    if meta["format"] != FORMAT:
+        raise ValueError(f"{source} has csa.format {meta['format']}, this runtime reads format {FORMAT}: re-export it with this csa_lightning")
+    return meta
+
+
+def _onnxruntime() -> Any:
+    try:
+        import onnxruntime
+    except ImportError:  # pragma: no cover - depends on the install
+        raise ImportError("csa_lightning.runtime needs onnxruntime: pip install 'csa_lightning[deploy]'") from None
+    return onnxruntime
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The exported copilot's metadata (dims, bounds, schedule, config hash, versions), without running it."""
+    return OnnxCopilot(path).metadata
+
+
+class OnnxCopilot:
+    """An exported copilot: `act(state, user_action, alpha)` with `Copilot.act`'s contract on numpy arrays.
+
+    A graph exported with `--alpha A` serves alpha = A (and alpha = 0, the identity) only, and says so
+    for any other alpha (`fixed_alpha`).
+
+    `threads` is onnxruntime's intra-op thread count (1: lowest batch-1 latency and no contention with
+    the control loop; raise it for large batches). A batch of one row runs through preallocated,
+    pre-bound input and output buffers (onnxruntime io_binding), which saves the per-call
+    allocation and feed-dict conversion of `InferenceSession.run` (bench/latency.py); other batch
+    sizes use `run`. A lock makes those shared buffers safe to call from several threads.
+    """
+
+    def __init__(self, path: str | os.PathLike, threads: int = DEFAULT_THREADS, providers: Sequence[str] = ("CPUExecutionProvider",),
+                 io_binding: bool = True) -> None:
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.path = os.fspath(path)
+        if not os.path.isfile(self.path):
+            raise FileNotFoundError(f"exported copilot not found: {self.path!r}; create it with `python -m csa_lightning export`")
+        ort = _onnxruntime()
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(self.path, options, providers=list(providers))
+        self.metadata = parse_metadata(self.session.get_modelmeta().custom_metadata_map, repr(self.path))
+        m = self.metadata
+        self.name: str = m["copilot"]
+        self.dagger: bool = bool(m["dagger"])
+        self.state_dim: int = int(m["state_dim"])
+        self.action_dim: int = int(m["action_dim"])
+        schedule = m["sigma"]
+        self.sigma_min, self.sigma_max, self.rho = float(schedule["sigma_min"]), float(schedule["sigma_max"]), float(schedule["rho"])
+        self.fixed_alpha: float | None = None if m.get("alpha") is None else float(m["alpha"])  # export --alpha
+        self._lock = threading.Lock()
+        self._binding = self._bind_batch_one() if io_binding else None
+
+    def _bind_batch_one(self) -> Any:
+        """io_binding over preallocated [1, S], [1, A], [1] inputs and a [1, A] output."""
+        self._state_buf = np.zeros((1, self.state_dim), np.float32)
+        self._action_buf = np.zeros((1, self.action_dim), np.float32)
+        self._sigma_buf = np.ones(1, np.float32)
+        self._out_buf = np.zeros((1, self.action_dim), np.float32)
+        binding = self.session.io_binding()
+        inputs = [("state", self._state_buf), ("user_action", self._action_buf), ("sigma", self._sigma_buf)]
+        for name, buf in inputs[: 2 if self.fixed_alpha is not None else 3]:
+            binding.bind_cpu_input(name, buf)
+        binding.bind_output("action", "cpu", 0, np.float32, list(self._out_buf.shape), self._out_buf.ctypes.data)
+        return binding
+
+    def sigma(self, alpha: float) -> float:
+        return alpha_to_sigma(alpha, self.sigma_min, self.sigma_max, self.rho)
+
+    def act(self, state: Any, user_action: np.ndarray, alpha: float) -> np.ndarray:
+        """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it."""
+        return validation.guarded_act(self._run, state, user_action, alpha, self.state_dim, self.action_dim, self.name)
+
+    def _run(self, state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
+        """One graph call on validated float32 [B, S], [B, A] (the `validation.ArrayAct` of `act`)."""
+        fixed = self.fixed_alpha is not None
+        if fixed and not math.isclose(alpha, self.fixed_alpha, rel_tol=1e-6):
+            raise ValueError(
+                f"{self.path!r} was exported for alpha={self.fixed_alpha:g} only (export --alpha), got alpha={alpha:g}: "
+                "re-export it without --alpha to serve every alpha"
+            )
+        sigma = self.sigma(alpha)
+        if self._binding is not None and state.shape[0] == 1:
+            with self._lock:
+                self._state_buf[...] = state
+                self._action_buf[...] = user_action
+                self._sigma_buf[0] = sigma
+                self.session.run_with_iobinding(self._binding)
+                return self._out_buf.copy()
+        feeds = {"state": state, "user_action": user_action}
+        if not fixed:
+            feeds["sigma"] = np.array([sigma], np.float32)
+        return self.session.run(("action",), feeds)[0]
+
+    def nfe(self, alpha: float) -> int:
+        """Student calls per `act` (the paper's NFE column): one, none at alpha = 0."""
+        return 0 if alpha == 0 else 1
+
+    def extra_calls(self, alpha: float) -> int:
+        """Forward-model calls per `act` (CSA-dagger)."""
+        return int(self.dagger and alpha > 0)
+
+    def __repr__(self) -> str:
+        return f"OnnxCopilot({self.path!r}, {self.name}, state_dim={self.state_dim}, action_dim={self.action_dim})"
