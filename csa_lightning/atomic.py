@@ -3,6 +3,11 @@
 Readers never see a partial file or folder, and a kill at any moment leaves either the old
 artefact or the new one in place. Every writer in the package (results, datasets, checkpoints of
 RL experts, plots) goes through these helpers.
+
+`failpoint` marks the instants where a kill is most likely to leave a half-written artefact (a temp
+file complete but not renamed, a folder renamed aside but its successor not yet in); it is inert
+unless the environment variable CSA_FAILPOINT names it, and then the process SIGKILLs itself there,
+as a crash at that instant would. tests/test_faults.py kills every stage at these points.
 """
 
 from __future__ import annotations
@@ -12,9 +17,24 @@ import io
 import json
 import os
 import shutil
+import signal
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
+
+
+FAILPOINT_ENV = "CSA_FAILPOINT"
+
+
+def failpoint(point: str, path: str | os.PathLike = "") -> None:
+    """Kill this process here if CSA_FAILPOINT is `point` or `point@text` with `text` in `path`
+    (fault injection for the tests; a no-op otherwise)."""
+    spec = os.environ.get(FAILPOINT_ENV)
+    if not spec:
+        return
+    name, _, where = spec.partition("@")
+    if name == point and where in os.fspath(path):
+        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -31,6 +51,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the result ordinary permissions
+        failpoint("write.before_rename", path)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -79,6 +100,7 @@ def atomic_directory(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    failpoint("dir.before_swap", target)
     swap_directory(tmp, target)
 
 
@@ -92,6 +114,7 @@ def swap_directory(finished: str | os.PathLike, target: str | os.PathLike) -> No
     if target.exists():
         old = Path(tempfile.mkdtemp(prefix=f"{target.name}.old-", dir=target.parent))
         os.replace(target, old / target.name)
+        failpoint("swap.old_aside", target)
     os.replace(finished, target)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
@@ -132,5 +155,6 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "ensure_writable",
+    "failpoint",
     "swap_directory",
 ]

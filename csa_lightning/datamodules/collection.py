@@ -3,7 +3,10 @@
 A TorchRL `Collector` rolls the expert (a TensorDictModule) in a `TorchRLBatchedEnv`; finished
 episodes are kept when they succeeded, until `num_transitions` transitions are kept. The dataset is a
 TensorDict memory-map written to `<path>.tmp-*` and renamed to `<path>` only when complete, with
-`metadata.json` beside the tensors. A second call with the same settings reuses it.
+`metadata.json` beside the tensors. A second call with the same settings reuses it once its
+tensors pass the integrity check (`integrity.load_dataset`); a damaged one is collected again (the
+same settings and seed give the same dataset). Arguments are checked before any work
+(`check_collect_args`): a config's `num_transitions: twenty` is a clear error, not a crash later.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from csa_lightning.envs import env_spec, make_batched_env
 from csa_lightning.envs.torchrl_env import TorchRLBatchedEnv
 from csa_lightning.experts import make_expert
 from csa_lightning.atomic import atomic_directory, ensure_writable, recover_directory
+from csa_lightning.datamodules.integrity import DatasetError, load_dataset
 from csa_lightning.seeds import describe
 from csa_lightning.versions import library_versions
 
@@ -32,18 +36,50 @@ METADATA = "metadata.json"
 DATASET_FORMAT = 1
 
 
+# metadata.json fields every reader relies on, and what each must be
+REQUIRED_METADATA = {"env": str, "state_dim": int, "action_dim": int, "num_transitions": int, "action_low": list, "action_high": list}
+
+
 def read_metadata(path: str | os.PathLike) -> dict[str, Any] | None:
-    """The dataset's metadata.json, None if there is none; a corrupt one is a clear error."""
+    """The dataset's metadata.json, None if there is none; a corrupt one is a clear DatasetError."""
     meta = Path(path) / METADATA
     if not meta.is_file():
         return None
     try:
         content = json.loads(meta.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{meta} is not valid JSON ({err}): the dataset is damaged; collect it again with --overwrite") from None
+    except (OSError, ValueError) as err:  # ValueError: JSONDecodeError and UnicodeDecodeError
+        raise DatasetError(f"{meta} is not valid JSON ({err}): the dataset is damaged; collect it again with --overwrite") from None
     if not isinstance(content, dict):
-        raise ValueError(f"{meta} does not hold a JSON object: the dataset is damaged; collect it again with --overwrite")
+        raise DatasetError(f"{meta} does not hold a JSON object: the dataset is damaged; collect it again with --overwrite")
+    wrong = [f"{k} ({t.__name__})" for k, t in REQUIRED_METADATA.items()
+             if not isinstance(content.get(k), t) or isinstance(content.get(k), bool)]
+    if wrong:
+        raise DatasetError(f"{meta} lacks or mistypes {', '.join(wrong)}: the dataset is damaged; collect it again with --overwrite")
     return content
+
+
+def check_collect_args(num_transitions: Any = 1, num_envs: Any = 1, seed: Any = 0, frames_per_env: Any = 1,
+                       max_episodes: Any = None, env: Any = "lander", expert: Any = "heuristic",
+                       env_kwargs: Any = None, expert_kwargs: Any = None, where: str = "collect") -> None:
+    """ValueError naming the argument, unless every collection argument has its type and range."""
+    def integer(name: str, value: Any, low: int | None) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"{where}: {name} must be an integer, got {value!r} ({type(value).__name__})")
+        if low is not None and value < low:
+            raise ValueError(f"{where}: {name} must be >= {low}, got {value}")
+
+    integer("num_transitions", num_transitions, 1)
+    integer("num_envs", num_envs, 1)
+    integer("frames_per_env", frames_per_env, 1)
+    integer("seed", seed, None)
+    if max_episodes is not None:
+        integer("max_episodes", max_episodes, 1)
+    for name, value in (("env", env), ("expert", expert)):
+        if not isinstance(value, str) or not value:
+            raise ValueError(f"{where}: {name} must be a name (a string), got {value!r}")
+    for name, value in (("env_kwargs", env_kwargs), ("expert_kwargs", expert_kwargs)):
+        if value is not None and not isinstance(value, dict):
+            raise ValueError(f"{where}: {name} must be a mapping, got {value!r}")
 
 
 def collect(
@@ -61,24 +97,29 @@ def collect(
     progress: bool = True,
 ) -> Path:
     """Collect (or reuse) a successful-episodes-only dataset at `path`; returns the path."""
+    check_collect_args(num_transitions, num_envs, seed, frames_per_env, max_episodes, env, expert, env_kwargs, expert_kwargs)
     env_kwargs, expert_kwargs = dict(env_kwargs or {}), dict(expert_kwargs or {})
     request = {"env": env, "expert": expert, "num_transitions": num_transitions, "seed": seed,
                "env_kwargs": env_kwargs, "expert_kwargs": expert_kwargs}
     target = Path(path)
     recover_directory(target)  # a kill during a previous swap: put the old dataset back
-    existing = read_metadata(target)
-    if existing is not None and not overwrite:
+    existing = None if overwrite else read_metadata(target)  # overwrite: even a damaged metadata.json
+    if existing is not None:
         previous = {k: existing.get(k) for k in request}
-        if previous == request and (target / "tensors" / "meta.json").is_file():
-            log.info("reusing the dataset at %s (%d transitions)", target, existing["num_transitions"])
-            return target
         if previous == request:
-            raise FileExistsError(f"{target} has a metadata.json but no tensors: it is not a complete dataset; pass overwrite (--overwrite)")
-        raise FileExistsError(
-            f"{target} holds a dataset collected with different settings:\n  on disk: {previous}\n  asked:   {request}\n"
-            "choose another data path, or pass overwrite=True (--overwrite true) to replace it"
-        )
-    if target.exists() and existing is None and not overwrite:
+            try:
+                load_dataset(target, existing)
+            except DatasetError as err:  # the same settings and seed collect the same dataset again
+                log.warning("%s: collecting it again", err)
+            else:
+                log.info("reusing the dataset at %s (%d transitions)", target, existing["num_transitions"])
+                return target
+        else:
+            raise FileExistsError(
+                f"{target} holds a dataset collected with different settings:\n  on disk: {previous}\n  asked:   {request}\n"
+                "choose another data path, or pass overwrite=True (--overwrite true) to replace it"
+            )
+    elif target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists but has no {METADATA}: it is not a complete dataset; remove it or pass overwrite")
 
     ensure_writable(target.parent, "dataset folder")  # before the collection, not after it

@@ -64,18 +64,25 @@ def _check_file_sizes(root: Path, folder: Path) -> None:
     """Each `<key>.memmap` must hold the bytes its meta.json shape and dtype need; recurse into sub-dicts."""
     try:
         meta = json.loads((folder / "meta.json").read_text())
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:  # ValueError: JSONDecodeError and UnicodeDecodeError (a truncated / garbled file)
         raise _fail(root, f"{folder / 'meta.json'} cannot be read ({err})") from None
+    if not isinstance(meta, dict):
+        raise _fail(root, f"{folder / 'meta.json'} does not hold a JSON object")
     for key, entry in meta.items():
         if not isinstance(entry, dict):
             continue
+        if not key or key in (".", "..") or "/" in key or "\\" in key or "\0" in key:
+            raise _fail(root, f"{folder / 'meta.json'} names the field {key!r}, which is not a plain name")
         if entry.get("type") == "TensorDict":
             _check_file_sizes(root, folder / key)
         elif "shape" in entry and "dtype" in entry:
             dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."), None)
             if not isinstance(dtype, torch.dtype):
                 raise _fail(root, f"{folder / 'meta.json'} gives {key} the unknown dtype {entry['dtype']!r}")
-            expected = math.prod(int(n) for n in entry["shape"]) * torch.empty((), dtype=dtype).element_size()
+            shape = entry["shape"]
+            if not isinstance(shape, list) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
+                raise _fail(root, f"{folder / 'meta.json'} gives {key} the invalid shape {shape!r}")
+            expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
             file = folder / f"{key}.memmap"
             if expected == 0:  # tensordict writes no file for an empty tensor (e.g. goal_dim 0)
                 continue

@@ -9,7 +9,12 @@ around that lives here, once, so both algorithms resume, log and export alike:
   episodes), the evaluation history and the best result; the training env continues its
   ``"rl_train"`` episode stream and the torch seed moves on with the env steps. The replay buffer is
   not saved: a resumed off-policy run refills it before it updates again.
-* checkpoints every `checkpoint_every` env steps and at the end, atomically (`csa_lightning.atomic`).
+* checkpoints every `checkpoint_every` env steps and at the end, atomically (`csa_lightning.atomic`);
+  a kill at any instant leaves the previous ``last.pt`` whole. Evaluations and exports happen
+  between checkpoints, so a resumed run takes its best result from ``expert.pt`` when that file is
+  newer and better than the checkpoint's: a kill never lets a worse actor overwrite the best one.
+* ``out_dir`` is checked writable before any env is built; checkpoints are read weights-only
+  (`csa_lightning.artefacts.read_checkpoint`).
 * evaluate-and-export every `eval_every` env steps and at the end: the deterministic actor on the
   ``"rl_eval"`` episodes; ``expert_last.pt`` always, ``expert.pt`` when its success is the best so far
   (both in the `csa_lightning.experts.learned` format), ``eval_history.jsonl``, ``summary.json``.
@@ -34,7 +39,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from csa_lightning.atomic import atomic_torch_save, atomic_write_json, atomic_write_text
+from csa_lightning.artefacts import read_checkpoint
+from csa_lightning.atomic import atomic_torch_save, atomic_write_json, atomic_write_text, ensure_writable
 from csa_lightning.experts.learned import expert_module, export_expert
 from csa_lightning.rl.envs import evaluate_expert, seed_training_env
 
@@ -150,10 +156,12 @@ class Run:
         self.eval_env_kwargs = eval_env_kwargs
         self.can_evaluate = env in available_envs() and settings.eval_episodes > 0
         torch.set_num_threads(int(settings.num_threads))
-        os.makedirs(out_dir, exist_ok=True)
+        ensure_writable(out_dir, f"{algorithm.upper()} output folder")  # before hours of training, not after
         self.last_path = os.path.join(out_dir, "last.pt")
         self.ckpt = self._load() if settings.resume else None
         self._restore_counters(self.ckpt or {})
+        if self.ckpt is not None:
+            self._reconcile_best()
         self.notes: dict[str, Any] = {}  # algorithm facts for summaries and expert files (e.g. tolerance)
         torch.manual_seed(self.seed + self.env_steps)  # a resumed run does not replay its noise
         np.random.seed(self.seed)
@@ -172,7 +180,7 @@ class Run:
     def _load(self) -> dict[str, Any] | None:
         if not os.path.isfile(self.last_path):
             return None
-        ckpt = torch.load(self.last_path, map_location="cpu", weights_only=True)
+        ckpt = read_checkpoint(self.last_path, f"{self.algorithm.upper()} training checkpoint")
         if ckpt.get("format") != self.format:
             raise ValueError(
                 f"{self.last_path!r} is not a {self.algorithm.upper()} training checkpoint of this version: its format is "
@@ -185,6 +193,20 @@ class Run:
         self.start_steps, self.start_updates = self.env_steps, self.updates
         self.history: list[dict[str, Any]] = [dict(h) for h in ckpt.get("history", [])]
         self.best: dict[str, Any] = dict(ckpt.get("best", {"success": -1.0}))
+
+    def _reconcile_best(self) -> None:
+        """A kill after an export but before the next checkpoint leaves ``expert.pt`` better than
+        the checkpoint's best: take its result, so that a worse actor never replaces it."""
+        path = os.path.join(self.out_dir, "expert.pt")
+        if not os.path.isfile(path):
+            return
+        try:
+            exported = read_checkpoint(path, "expert file").get("meta", {}).get("eval", {})
+        except (ValueError, OSError):
+            return  # unreadable: the next evaluation writes a fresh one
+        success = exported.get("success") if isinstance(exported, dict) else None
+        if isinstance(success, (int, float)) and success > self.best.get("success", -1.0):
+            self.best = dict(exported)
 
     def track(self, **stateful: Any) -> None:
         """Checkpoint these (``state_dict`` / ``load_state_dict``); restored now when resuming."""
