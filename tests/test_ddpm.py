@@ -186,6 +186,8 @@ class Transitions(Dataset):
 
 
 class TinyDataModule(L.LightningDataModule):
+    action_bounds = ([-1.0] * A, [1.0] * A)  # the env's bounds: a self-fitting normaliser takes them from here
+
     def train_dataloader(self):
         return DataLoader(Transitions(256, 0), batch_size=64, shuffle=True)
 
