@@ -217,7 +217,7 @@ def test_ddpm_baseline_trains_and_checkpoint_loads_into_copilot(tmp_path):
     batch = Transitions(5, 2)
     out = copilot.act(batch.s.numpy(), batch.a.numpy(), 0.4)
     assert out.shape == (5, A) and np.isfinite(out).all()
-    assert (out >= -1).all() and (out <= 1).all()  # clipped to the data's action bounds
+    assert (out >= -1).all() and (out <= 1).all()  # clipped to the env's action bounds
     single = copilot.act(batch.s[0], batch.a[0], 0.4)  # one state, torch in -> torch out
     assert isinstance(single, torch.Tensor) and single.shape == (A,)
     with pytest.raises(ValueError, match="holds a 'ddpm_baseline' model"):
