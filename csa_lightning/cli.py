@@ -13,8 +13,9 @@ from __future__ import annotations
 import os
 import sys
 import argparse
+import contextlib
 import logging
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import torch
 import yaml
@@ -55,6 +56,39 @@ def configure_threads() -> None:
     torch.set_num_threads(threads)
 
 
+# errors that are about the user's files and settings, not bugs: one line on stderr, exit status 1
+USER_ERRORS = (
+    ("csa_lightning.artefacts", "ArtefactError"),  # a damaged / foreign checkpoint
+    ("csa_lightning.datamodules.integrity", "DatasetError"),  # a damaged dataset
+    ("csa_lightning.trust", "UntrustedImportError"),  # a reference to a module outside the trusted packages
+)
+DEBUG_ENV = "CSA_DEBUG"
+
+
+def user_error(err: BaseException) -> bool:
+    """Whether `err` is a user-facing error (a file missing, present, unwritable, damaged, untrusted).
+    The package's error types are looked up where already imported: one raised means its module is."""
+    if isinstance(err, (FileNotFoundError, FileExistsError, PermissionError)):
+        return True
+    for module, name in USER_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(err, cls):
+            return True
+    return False
+
+
+@contextlib.contextmanager
+def user_errors() -> Iterator[None]:
+    """A user-facing error becomes `error: <message>` (one line, exit status 1) unless CSA_DEBUG=1."""
+    try:
+        yield
+    except Exception as err:  # noqa: BLE001 - filtered by user_error; everything else propagates
+        if not user_error(err) or os.environ.get(DEBUG_ENV) == "1":
+            raise
+        message = " ".join(str(err).split()) or type(err).__name__
+        raise SystemExit(message if message.startswith("error: ") else f"error: {message}") from None
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -62,6 +96,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(USAGE.format(own=own))
         return
     configure_threads()
+    with user_errors():
+        _dispatch(argv)
+
+
+def _dispatch(argv: list[str]) -> None:
     command, rest = argv[0], argv[1:]
     from csa_lightning import pipeline
 
@@ -220,7 +259,8 @@ def run_subcommand(command: str, args: Sequence[str]) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(name)s] %(message)s")
     if command not in SUBCOMMANDS:  # pragma: no cover
         raise SystemExit(f"unknown subcommand {command}")
-    SUBCOMMANDS[command](args)
+    with user_errors():
+        SUBCOMMANDS[command](args)
 
 
 def _float(value: str) -> float:

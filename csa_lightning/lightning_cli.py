@@ -6,7 +6,8 @@ function that the run will call. So this CLI trusts only the import paths in `TR
 package, Lightning, torch's optimisers and layers, torchmetrics): jsonargparse refuses any other
 import path *before* importing it, and a callable value must be a function of this package.
 `CSA_TRUSTED_IMPORTS=pkg1,pkg2` trusts more import paths; `CSA_TRUST_CONFIG=1` trusts the config
-entirely (both: environment variables, so that no config can grant itself trust).
+entirely (both: environment variables, so that no config can grant itself trust; the policy lives in
+csa_lightning/trust.py, shared with the pipeline and the `module:attribute` references).
 
 Every mistake in a config is one line on stderr and exit status 1, never a traceback: a value
 the parser refuses, a class whose constructor refuses its arguments (a missing or damaged dataset
@@ -28,47 +29,13 @@ from lightning.pytorch.cli import LightningCLI
 from csa_lightning.artefacts import ArtefactError, read_checkpoint
 from csa_lightning.atomic import ensure_writable
 from csa_lightning.datamodules import TransitionDataModule
-
-TRUST_ENV = "CSA_TRUST_CONFIG"  # "1": trust every import path and callable a config names
-TRUSTED_IMPORTS_ENV = "CSA_TRUSTED_IMPORTS"  # comma-separated import paths trusted besides TRUSTED_IMPORTS
-DEBUG_ENV = "CSA_DEBUG"
-TRUSTED_IMPORTS = (
-    "csa_lightning",
-    "lightning.pytorch",
-    "lightning.fabric",
-    "pytorch_lightning",
-    "lightning_fabric",
-    "torch.optim",
-    "torch.nn",
-    "torchmetrics",
+from csa_lightning.trust import (  # noqa: F401 - re-exported: the policy's old home
+    TRUST_ENV, TRUSTED_CALLABLES, TRUSTED_IMPORTS, TRUSTED_IMPORTS_ENV, check_import_path, trusted, trusted_imports,
+    under, untrusted_message,
 )
-TRUSTED_CALLABLES = ("csa_lightning",)  # modules whose functions a config may name as a Callable value
 
-
-def trusted() -> bool:
-    return os.environ.get(TRUST_ENV, "") == "1"
-
-
-def trusted_imports() -> tuple[str, ...]:
-    extra = [p.strip() for p in os.environ.get(TRUSTED_IMPORTS_ENV, "").split(",") if p.strip()]
-    return (*TRUSTED_IMPORTS, *extra)
-
-
-def _under(path: str, prefixes: Sequence[str]) -> bool:
-    return any(path == p or path.startswith(p + ".") for p in prefixes)
-
-
-def check_import_path(path: str, where: str = "config") -> None:
-    """SystemExit unless `path` (a class_path or callable a config names) may be imported: for code
-    that imports a config's class_path itself (e.g. the pipeline reading a model's init arguments)."""
-    if not trusted() and not _under(path, trusted_imports()):
-        raise SystemExit(untrusted_message(path, where))
-
-
-def untrusted_message(path: str, where: str) -> str:
-    return (f"{where.rstrip(': ')}: refusing to import {path!r}: a config may name classes and functions of "
-            f"{', '.join(trusted_imports())} only (set {TRUSTED_IMPORTS_ENV}=<package> to trust a package, "
-            f"or {TRUST_ENV}=1 to trust this config entirely)")
+DEBUG_ENV = "CSA_DEBUG"
+_under = under  # the name this module used before the policy moved to csa_lightning.trust
 
 
 @contextlib.contextmanager

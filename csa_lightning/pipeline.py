@@ -92,6 +92,7 @@ class Pipeline:
         if overrides is not None and getattr(overrides, "data_path", None):
             self.data["path"] = overrides.data_path
         self.data["path"] = self.format(self.data["path"])
+        _check_collect_args(self.data, self.seed, f"{path}: data")
         self.stages: dict[str, dict[str, Any]] = {}
         for name, stage in (cfg.get("stages") or {}).items():
             stage = dict(stage or {})
@@ -142,6 +143,7 @@ class Pipeline:
 
         kwargs = {k: v for k, v in self.data.items()}
         kwargs.setdefault("seed", self.seed)
+        _check_collect_args(kwargs, self.seed, f"{self.path}: data")
         kwargs["expert_kwargs"] = self.task.expert_kwargs
         return collect(**kwargs, overwrite=overwrite)
 
@@ -149,7 +151,9 @@ class Pipeline:
         """A finished artefact: a checkpoint and its completion record (a killed run has none)."""
         if self.stages[name].get("checkpoint"):
             return self.artefact(name).is_file()
-        if self.artefact(name).is_file() and completion_record(self.stage_dir(name)) is None:
+        # first: a stage that finished but was not swapped in yet (killed during the swap) is swapped in now
+        record = completion_record(self.stage_dir(name))
+        if self.artefact(name).is_file() and record is None:
             print(f"[csa] stage {name}: {self.artefact(name)} has no completion record (killed, or made by an older "
                   "version): training it again", flush=True)
             return False
@@ -300,9 +304,24 @@ def _model_init_params(stage_config: str) -> set[str]:
     class_path = model.get("class_path") if isinstance(model, dict) else None
     if not class_path or "." not in class_path:
         return set()
+    from csa_lightning.trust import check_import_path
+
+    check_import_path(class_path, f"{stage_config}: model.class_path")  # before importing it (it runs its code)
     module, _, name = class_path.rpartition(".")
     cls = getattr(importlib.import_module(module), name)
     return set(inspect.signature(cls.__init__).parameters)
+
+
+def _check_collect_args(data: dict[str, Any], seed: int, where: str) -> None:
+    """SystemExit naming the key unless every `data:` collection argument has its type and range."""
+    from csa_lightning.datamodules.collection import check_collect_args
+
+    args = {k: v for k, v in data.items() if k != "path"}
+    args.setdefault("seed", seed)
+    try:
+        check_collect_args(**args, where=where)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
 
 
 def _integer(value: Any, where: str) -> int:

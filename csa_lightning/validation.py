@@ -7,7 +7,8 @@ torch is not installed); the torch-tensor path of `Copilot` reuses its shape and
 
 Guarantees of `guarded_act` (the numpy path of every copilot):
 * alpha is a real number in [0, 1] (not a bool, a string or NaN): TypeError / ValueError otherwise;
-* inputs are cast to float32 first and checked for NaN / inf after the cast, so a float64 value beyond
+* inputs are numeric arrays (dtype kind f / i / u: an object, string or bool array is a TypeError,
+  never converted, so no element's `__float__` runs); they are cast to float32 first and checked for NaN / inf after the cast, so a float64 value beyond
   float32's range (1e39) is caught as such instead of turning into inf inside the network;
 * alpha = 0 returns a copy of `user_action` (no network call, no clipping);
 * the returned action is finite: a non-finite output (e.g. from a finite but absurd state such as 1e30,
@@ -70,6 +71,8 @@ def as_batch(x: Any, dim: int, what: str) -> np.ndarray:
         arr = arr.reshape(1, -1)
     if arr.ndim != 2 or arr.shape[1] != dim:
         raise shape_error(what, dim, original.shape)
+    if arr.dtype.kind not in "fiu":  # object / string / bool arrays: never converted (an object's __float__ is code)
+        raise TypeError(f"{what} must be a numeric array, got dtype {arr.dtype}")
     if arr.dtype != np.float32:
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, with the row
             arr = arr.astype(np.float32)

@@ -106,8 +106,6 @@ def test_num_transitions_twenty_is_refused_before_any_work(tmp_path):
     assert not (tmp_path / "d").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="lead: pipeline.py Pipeline.__init__ should check data: with "
-                   "collection.check_collect_args(**data, where=f'{path}: data') and raise SystemExit(str(err))")
 def test_num_transitions_twenty_in_a_config_is_one_line(tmp_path):
     config = pipeline_yaml(tmp_path, tmp_path / "d")
     cfg = yaml.safe_load(config.read_text())
@@ -156,8 +154,6 @@ class Loud:
         return 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/validation.py as_batch (before the float32 cast) should raise "
-                   "TypeError(f'{what} must be a numeric array, got dtype {arr.dtype}') unless arr.dtype.kind in 'fiu'")
 @pytest.mark.parametrize("alpha", [0.0, 0.3])
 def test_object_arrays_to_act_are_refused(alpha):
     from csa_lightning.copilots.base import NoCopilot
@@ -179,8 +175,6 @@ def test_alpha_as_a_string_or_bool_is_refused(alpha):
         NoCopilot(8, 2).act(np.zeros(8, np.float32), np.zeros(2, np.float32), alpha)
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/evaluation/plan.py EvaluationPlan.__post_init__ casts alphas "
-                   "with float(): use validation.check_alpha(a) (and raise SystemExit naming evaluate.alphas)")
 @pytest.mark.parametrize("alpha", ["0.3", True])
 def test_alpha_as_a_string_or_bool_in_a_config_is_refused(tmp_path, alpha):
     from csa_lightning.pipeline import Pipeline
@@ -242,8 +236,6 @@ def test_bad_checkpoint_files_named_in_a_stage_config_are_one_line(tmp_path, dat
     assert str(path) in message and WHY[kind] in message
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/modules/base.py load_checkpoint should read through "
-                   "artefacts.read_checkpoint(path, f'{kind} checkpoint') (and experts/learned.py load_learned_expert too)")
 @pytest.mark.parametrize("kind", KINDS)
 def test_bad_checkpoint_files_through_the_api_name_the_file(tmp_path, kind):
     from csa_lightning.modules.base import load_checkpoint
@@ -278,8 +270,6 @@ def test_a_bad_rl_checkpoint_is_a_clear_error(tmp_path, kind):
         rl_run(tmp_path)
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/cli.py main() should turn ArtefactError, DatasetError, "
-                   "FileNotFoundError, FileExistsError and PermissionError into sys.exit(f'error: {err}')")
 def test_a_bad_rl_checkpoint_on_the_command_line_is_one_line(tmp_path):
     out_dir = tmp_path / "sac"
     out_dir.mkdir()
@@ -327,8 +317,6 @@ def test_an_unwritable_output_folder_is_found_before_any_work(tmp_path, dataset)
         rl_run(blocker / "sac")
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/cli.py main() should turn PermissionError (and the other "
-                   "user-facing errors) into sys.exit(f'error: {err}')")
 def test_an_unwritable_rl_output_folder_on_the_command_line_is_one_line(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
@@ -386,9 +374,6 @@ def test_the_import_policy_is_put_back_after_a_run():
     assert parsing_settings == before
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/pipeline.py _model_init_params imports the stage config's "
-                   "model class_path itself: call lightning_cli.check_import_path(class_path, stage_config) before "
-                   "importlib.import_module")
 def test_the_pipeline_does_not_import_an_untrusted_model_class(tmp_path, dataset, evil_module):
     env, marker = evil_module
     stage_config = tmp_path / "teacher.yaml"
@@ -400,10 +385,6 @@ def test_the_pipeline_does_not_import_an_untrusted_model_class(tmp_path, dataset
     one_line_error(proc, "refusing to import 'evilmod.Evil'")
 
 
-@pytest.mark.xfail(strict=True, reason="lead: csa_lightning/envs/reference.py resolve() imports any module a config, a "
-                   "dataset's metadata.json or a checkpoint names: apply the same trust check before importlib.import_module "
-                   "(move trusted()/trusted_imports()/check_import_path from lightning_cli.py to a stdlib-only module first; "
-                   "examples/point_reach then needs CSA_TRUSTED_IMPORTS=examples)")
 def test_an_env_reference_outside_the_trusted_packages_is_not_imported(tmp_path, monkeypatch):
     from csa_lightning.envs.reference import resolve
 

@@ -189,10 +189,10 @@ def test_every_pipeline_stage_survives_kills(tmp_path):
     f.lost(digest(run_dir / "teacher" / "checkpoints" / "last.ckpt") == teacher_ckpt, "the finished teacher changed")
     assert not (run_dir / "ddpm").exists() and (staging / "ddpm" / COMPLETE).is_file()
 
-    # the chain completes: the finished ddpm is taken up (resumed at its last step, not trained again)
+    # the chain completes: the finished ddpm is taken up (swapped in and reused, not trained again)
     rc, out = run(fit, tmp_path / "5.log")
     assert rc == 0, out[-3000:]
-    f.survived("stage ddpm: resuming the killed run" in out and stage_loads(run_dir / "ddpm", STEPS["ddpm"]),
+    f.survived("stage ddpm: reusing" in out and "stage ddpm: training" not in out and stage_loads(run_dir / "ddpm", STEPS["ddpm"]),
                "the finished ddpm staging folder was not taken up")
     assert "stage teacher: reusing" in out and "stage forward: reusing" in out
     assert all(stage_loads(run_dir / s, n) for s, n in STEPS.items())

@@ -73,6 +73,14 @@ def _trainer(steps: int, **kwargs) -> L.Trainer:
 TASK = register("test_slide", Slide, SlideExpert, eps={"noisy": 0.5}, alphas=(0.2, 0.5))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def trust_this_module():
+    """The references below name this module's task: the user's opt-in (csa_lightning/trust.py)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("CSA_TRUSTED_IMPORTS", __name__)
+        yield
+
+
 # ------------------------------------------------------------------------------ the chain
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):

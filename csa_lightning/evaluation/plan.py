@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 from csa_lightning.evaluation.copilots import canonical_names
 from csa_lightning.seeds import BLOCK, MAX_BLOCKS
 from csa_lightning.tasks import Task
+from csa_lightning.validation import check_alpha
 
 # The paper's protocol (sec. 4.3): 10 seeds x 30 episodes reported; alpha chosen on other seeds.
 PAPER_SEEDS, PAPER_EPISODES, SELECTION_SEEDS = 10, 30, 2
@@ -52,7 +53,7 @@ class EvaluationPlan:
         pilots = dict(self.pilots) or dict(self.task.eps)
         object.__setattr__(self, "pilots", {str(k): float(v) for k, v in pilots.items()})
         object.__setattr__(self, "pilot_kwargs", _pilot_kwargs(self.pilot_kwargs))
-        object.__setattr__(self, "alphas", tuple(sorted({float(a) for a in (self.alphas or self.task.alphas)})))
+        object.__setattr__(self, "alphas", tuple(sorted({_alpha(a) for a in (self.alphas or self.task.alphas)})))
         object.__setattr__(self, "copilots", tuple(self.copilots))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         object.__setattr__(self, "selection_seeds", tuple(int(s) for s in self.selection_seeds))
@@ -63,6 +64,20 @@ class EvaluationPlan:
         d = asdict(self)
         d["task"] = self.task.to_dict()
         return d
+
+
+def _alpha(a: Any) -> float:
+    """An alpha through `validation.check_alpha`: a string ("0.3") or a bool (true) is an error, never 0.3 / 1.0."""
+    try:
+        return check_alpha(a)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"alphas: {err}") from None
+
+
+def _sequence(what: str, value: Any) -> Sequence[Any]:
+    if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
+        raise TypeError(f"{what} must be a list of numbers in [0, 1], got {value!r}")
+    return value
 
 
 def _blocks(what: str, value: Any) -> tuple[int, ...]:
@@ -139,7 +154,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
             pilots=pilots,
             pilot_kwargs=pilot_kwargs,
             copilots=canonical_names(tuple(settings.get("copilots") or ("none", "csa", "csa-dagger"))),
-            alphas=tuple(float(a) for a in settings.get("alphas") or ()),
+            alphas=tuple(_alpha(a) for a in _sequence(f"{where}.alphas", settings.get("alphas") or ())),
             checkpoints=dict(checkpoints),
             **kwargs,
         )

@@ -37,6 +37,7 @@ from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.nn.distributions import NormalParamExtractor
 from torch import Tensor, nn
 
+from csa_lightning.artefacts import read_checkpoint
 from csa_lightning.atomic import atomic_torch_save
 
 EXPERT_FORMAT = "csa_lightning.learned_expert/v1"
@@ -208,9 +209,9 @@ def load_learned_expert(path: str, env_name: str) -> TensorDictModule:
     """
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no learned expert file at {path!r}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != EXPERT_FORMAT:
-        hint = " (a training checkpoint such as last.pt? load expert.pt instead)" if isinstance(ckpt, dict) and "loss_module" in ckpt else ""
+    ckpt = read_checkpoint(path, "learned expert file")  # ArtefactError (a ValueError) naming the file if it is damaged
+    if ckpt.get("format") != EXPERT_FORMAT:
+        hint = " (a training checkpoint such as last.pt? load expert.pt instead)" if "loss_module" in ckpt else ""
         raise ValueError(f"{path!r} is not a learned expert file (format {EXPERT_FORMAT!r}){hint}")
     obs_spec = ckpt["obs_spec"]
     check_obs_spec(obs_spec, env_name, source=f"file {path!r}")

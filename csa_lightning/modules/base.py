@@ -13,6 +13,7 @@ import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import Tensor
 
+from csa_lightning.artefacts import read_checkpoint
 from csa_lightning.nets import Normalizer, compute_stats
 from csa_lightning.nets.normalizer import check_action_bounds
 
@@ -23,14 +24,16 @@ SELF_FIT_BATCHES = 64
 
 
 def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[str, Any]:
-    """torch.load(weights_only=True) with errors that say what to do."""
+    """`artefacts.read_checkpoint` (weights_only: nothing in the file runs) with errors that say what to
+    do: FileNotFoundError for a missing file, an ArtefactError (a ValueError) naming the file when it is
+    empty, damaged, not a torch checkpoint or not a dict, a ValueError when it is not this package's."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         hint = f" Train the {kind} stage first (see conf/lander.yaml)." if kind else ""
         raise FileNotFoundError(f"checkpoint not found: {path!r}.{hint}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    checkpoint = read_checkpoint(path, f"{kind} checkpoint" if kind else "checkpoint")
     info = checkpoint.get("csa")
-    if info is None:
+    if not isinstance(info, dict):
         raise ValueError(f"{path!r} is not a csa_lightning checkpoint (no 'csa' entry)")
     if kind is not None and info.get("kind") != kind:
         raise ValueError(f"{path!r} holds a {info.get('kind')!r} model, expected a {kind!r} checkpoint")

@@ -1,7 +1,10 @@
 # Your own task through the whole chain, without editing the package (examples/point_reach/README.md).
-#   python -m csa_lightning fit --config examples/point_reach/pipeline.yaml     (run from the repo root)
+#   CSA_TRUSTED_IMPORTS=examples python -m csa_lightning fit --config examples/point_reach/pipeline.yaml
+#   (run from the repo root)
 # The env and the expert are `module:attribute` references into examples/point_reach/task.py,
-# imported on first use by every stage (and by evaluation's worker processes). The stage configs
+# imported on first use by every stage (and by evaluation's worker processes) -- only because
+# CSA_TRUSTED_IMPORTS=examples trusts that package (csa_lightning/trust.py; without it the
+# reference is refused before its import). The stage configs
 # are the package's own (conf/stages/*.yaml); only sizes are overridden here, toy-sized for a
 # 2-core CPU machine (a few minutes).
 seed: 0
