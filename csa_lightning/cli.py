@@ -166,7 +166,7 @@ def _evaluate(args: Sequence[str]) -> None:
     from csa_lightning.pipeline import Pipeline
 
     p = _parser("evaluate", "Evaluate copilots with the surrogate pilots (the paper's protocol).")
-    p.add_argument("--copilots", default=None, help="comma-separated: none,csa,csa-dagger,edm-teacher,edm-teacher-dagger,ddpm")
+    p.add_argument("--copilots", default=None, help="comma-separated: none,csa,csa-dagger,csa-adaptive,csa-dagger-adaptive,edm-teacher,edm-teacher-dagger,ddpm")
     p.add_argument("--pilots", default=None, help="comma-separated pilot names (eps from the config)")
     p.add_argument("--alphas", default=None, help="comma-separated alphas")
     p.add_argument("--seeds", type=int, default=None, help="number of reported seeds (the paper: 10)")

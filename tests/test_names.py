@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from csa_lightning.copilots import COPILOT_ALIASES, COPILOT_NAMES, CSACopilot, DDPMCopilot, NoCopilot, TeacherCopilot, canonical_copilot_name
+from csa_lightning.copilots import COPILOT_ALIASES, COPILOT_NAMES, AdaptiveCSACopilot, CSACopilot, DDPMCopilot, NoCopilot, TeacherCopilot, canonical_copilot_name
 from csa_lightning.modules import ConsistencyStudent, DDPMBaseline, EDMTeacher, ForwardModel
 from helpers import tiny_checkpoints
 
@@ -55,6 +55,7 @@ def test_every_copilot_reports_a_canonical_name(ckpts):
     names = {CSACopilot.from_checkpoint(ckpts["student"], dagger=d).name for d in (False, True)}
     names |= {TeacherCopilot.from_checkpoint(ckpts["teacher"], ckpts["forward"], dagger=d).name for d in (False, True)}
     names |= {NoCopilot(4, 2).name, DDPMCopilot.name}
+    names |= {AdaptiveCSACopilot.from_checkpoint(ckpts["student"], dagger=d).name for d in (False, True)}
     assert names == set(COPILOT_NAMES)
 
 

@@ -3,7 +3,8 @@
 The copilot names that configs, the CLI, result tables and log keys use are defined here, once:
 `COPILOT_NAMES` is the canonical list and `canonical_copilot_name` maps the deprecated 0.1 names
 (`COPILOT_ALIASES`, kept for one release) onto it. "-dagger" is the paper's CSA-dagger variant: the
-intent condition comes from the forward model Phi(s, a_user).
+intent condition comes from the forward model Phi(s, a_user); "-adaptive" picks alpha per step (the
+`alpha` of `act` is then an upper bound).
 
 The classes are imported lazily, so reading the names does not import torch / Lightning models.
 """
@@ -19,8 +20,10 @@ CSA_DAGGER = "csa-dagger"
 EDM_TEACHER = "edm-teacher"
 EDM_TEACHER_DAGGER = "edm-teacher-dagger"
 DDPM = "ddpm"
+CSA_ADAPTIVE = "csa-adaptive"  # CSA with alpha chosen per step from the user action (copilots/adaptive.py)
+CSA_DAGGER_ADAPTIVE = "csa-dagger-adaptive"
 
-COPILOT_NAMES: tuple[str, ...] = (NONE, CSA, CSA_DAGGER, EDM_TEACHER, EDM_TEACHER_DAGGER, DDPM)
+COPILOT_NAMES: tuple[str, ...] = (NONE, CSA, CSA_DAGGER, EDM_TEACHER, EDM_TEACHER_DAGGER, DDPM, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE)
 COPILOT_ALIASES: dict[str, str] = {"csa-joint": CSA_DAGGER, "edm-teacher-joint": EDM_TEACHER_DAGGER}  # 0.1 names
 
 
@@ -36,6 +39,7 @@ def canonical_copilot_name(name: str) -> str:
 
 
 _CLASSES = {
+    "AdaptiveCSACopilot": "csa_lightning.copilots.adaptive",
     "Copilot": "csa_lightning.copilots.base",
     "NoCopilot": "csa_lightning.copilots.base",
     "CSACopilot": "csa_lightning.copilots.csa",
@@ -53,6 +57,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "AdaptiveCSACopilot",
     "COPILOT_ALIASES",
     "COPILOT_NAMES",
     "CSACopilot",

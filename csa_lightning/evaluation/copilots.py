@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Mapping
 
-from csa_lightning.copilots import CSA, CSA_DAGGER, DDPM, EDM_TEACHER, EDM_TEACHER_DAGGER, NONE, canonical_copilot_name
+from csa_lightning.copilots import CSA, CSA_ADAPTIVE, CSA_DAGGER, CSA_DAGGER_ADAPTIVE, DDPM, EDM_TEACHER, EDM_TEACHER_DAGGER, NONE, canonical_copilot_name
 from csa_lightning.copilots.base import Copilot, NoCopilot
 from csa_lightning.envs import EnvSpec
 
@@ -35,6 +35,10 @@ def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec:
             from csa_lightning.copilots.csa import CSACopilot
 
             copilots[name] = CSACopilot.from_checkpoint(ckpt("student"), dagger=name == CSA_DAGGER, device=device)
+        elif name in (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE):  # alpha per step; the swept alpha is its upper bound
+            from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+
+            copilots[name] = AdaptiveCSACopilot.from_checkpoint(ckpt("student"), dagger=name == CSA_DAGGER_ADAPTIVE, device=device)
         elif name in (EDM_TEACHER, EDM_TEACHER_DAGGER):
             from csa_lightning.copilots.teacher import TeacherCopilot
 

@@ -1,0 +1,220 @@
+"""Adaptive CSA: alpha chosen per step (per batch row) from how noisy the user's action looks.
+
+The paper's named future work (FlashBack, sec. 6: "gauge the professionalism of each user action ...
+and adjust alpha accordingly"), without a per-task sweep. CSA reads the user action a_u as a sample
+of the PF ODE at noise level sigma(alpha) (`edm.alpha_to_sigma`); a fixed alpha assumes every action
+is equally noisy. Here that noise level is *estimated* per action, in two student calls:
+
+1. probe: a_p = f(a_u, sigma(probe_alpha), s) at a probe level above the pilots' noise, i.e. mostly
+   the student's estimate of the expert's action at s; the displacement estimates a_u's noise. For
+   a_u = a_0 + sigma z, z ~ N(0, I_A) in the student's normalised action units,
+   ||a_u - a_0||_2 / sqrt(A) ~ sigma, so
+       sigma_hat = ||norm(a_u) - norm(a_p)||_2 / sqrt(A)                         (`noise_level`)
+   (the same reading of a_u as a noisy sample that the paper's alpha rests on, sec. 3.2).
+2. alpha_row = clip(round_to_grid(sigma_to_alpha(gain * sigma_hat)), alpha_min, alpha_max),
+   capped by the `alpha` passed to `act` (`rule_alpha`), then a_out = f(a_u, sigma(alpha_row), s):
+   CSA itself at that row's alpha. An expert-like action (sigma_hat ~ 0.1) is left nearly untouched
+   (alpha ~ 0.17, c_skip ~ 0.99), a random one (sigma_hat ~ 0.6-1.2 on the lander) gets alpha ~ 0.3-0.35.
+
+Meaning of the `alpha` argument of `act`: an upper bound on the per-row alpha (alpha = 1: the rule
+alone decides; alpha = 0: no assistance, as for every copilot). The chosen alpha stays in [0, 1].
+
+The constants are fixed once for the method, never per task or pilot (`AdaptiveRule`): the gain 0.5
+and the probe level were each chosen once on the lander, pooled over its four pilots (`GAIN`,
+`PROBE_ALPHA`: the data behind them), alpha_min / alpha_max = 0 / 1 leave the rule unclipped, and the
+grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.constant(c)`
+(alpha_min == alpha_max == c) skips the probe and is exactly `CSACopilot` at alpha min(c, alpha).
+
+Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
+1; CSA-dagger: the forward model once per student call, `extra_calls`). Rows whose level is 0 get
+a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
+rows still costs each row exactly one student evaluation after the probe.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from csa_lightning.copilots import CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE
+from csa_lightning.copilots.base import Copilot
+from csa_lightning.copilots.csa import CSACopilot
+from csa_lightning.diffusion import edm
+
+# The probe level: sigma(0.4) ~ 0.97 ~ 2 sigma_data (c_skip ~ 0.21), large enough to pull a flawed action
+# onto the expert's, small enough to stay near a_u's own mode. Chosen once, on lander states the expert
+# visits, pooled over the four pilots (`bench/adaptive_alpha.py --probe-check`, an older demo student): of
+# probes 0.3 / 0.4 / 0.5 / 0.69 (0.69: the public code's evaluation level, sigma ~ 11.5), 0.4's sigma_hat
+# tracks the true deviation ||a_u - a_expert|| / sqrt(A) best (pooled correlation 0.85 vs 0.82 / 0.83 /
+# 0.80) with est / true 0.86-1.17 per pilot at gain 1. No success rate was used; never re-tuned per task.
+PROBE_ALPHA = 0.4
+# The level CSA denoises from is gain * sigma_hat. Gain 1 would be the estimator read literally; it
+# over-assists (sigma_hat also holds the student's own error, ~0.1 on expert actions, and the slow
+# pilot's bias is not noise). Chosen once, pooled over the lander's four pilots on the 2 x 30 selection
+# episodes (never the reported ones), cap 1, an older demo student (`bench/adaptive_alpha.py
+# --gain-check`): pooled success 94.6 / 95.0 / 95.0 / 94.6 / 88.8 / 72.9 % at gain 0.25 / 0.35 / 0.5 /
+# 0.7 / 1 / 1.4, a plateau over 0.25-0.7; 0.5 is its middle. Kept for every task and pilot.
+GAIN = 0.5
+# The per-row alpha is rounded to the public CSA code's 30-level grid (alpha = t / 29, reference
+# facts: "30-level grid, level index 9"): <= 30 distinct levels per batch, so CSACopilot's per-alpha
+# constants stay cached (its LRU holds 32) and rows at one level share one graph call.
+GRID_LEVELS = 30
+
+
+@dataclass(frozen=True)
+class AdaptiveRule:
+    """The per-row alpha rule's constants, fixed once per method (module docstring: where each comes from)."""
+
+    probe_alpha: float = PROBE_ALPHA
+    gain: float = GAIN
+    alpha_min: float = 0.0
+    alpha_max: float = 1.0
+    grid_levels: int = GRID_LEVELS
+
+    def __post_init__(self) -> None:
+        for name in ("probe_alpha", "alpha_min", "alpha_max"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
+                raise ValueError(f"AdaptiveRule.{name} must be a number in [0, 1], got {value!r}")
+        if self.alpha_min > self.alpha_max:
+            raise ValueError(f"AdaptiveRule.alpha_min ({self.alpha_min}) must not exceed alpha_max ({self.alpha_max})")
+        if isinstance(self.gain, bool) or not isinstance(self.gain, (int, float)) or not (math.isfinite(self.gain) and self.gain >= 0.0):
+            raise ValueError(f"AdaptiveRule.gain must be a finite number >= 0, got {self.gain!r}")
+        if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
+            raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
+                             f"the levels, the probe and the cap), got {self.grid_levels!r}")
+        if not self.is_constant and self.probe_alpha == 0.0:
+            raise ValueError("AdaptiveRule.probe_alpha must be > 0: at alpha 0 the probe returns a_u and measures nothing")
+
+    @classmethod
+    def constant(cls, alpha: float) -> "AdaptiveRule":
+        """The rule that always picks `alpha`: the fixed CSA copilot (no probe call)."""
+        return cls(alpha_min=alpha, alpha_max=alpha)
+
+    @property
+    def is_constant(self) -> bool:
+        return self.alpha_min == self.alpha_max
+
+
+def sigma_to_alpha(sigma: Tensor, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
+    """The inverse of `edm.alpha_to_sigma` (paper eq. A.1 with i / (T - 1) = 1 - alpha), elementwise:
+    alpha = (sigma^(1/rho) - sigma_min^(1/rho)) / (sigma_max^(1/rho) - sigma_min^(1/rho)), sigma clamped
+    to [sigma_min, sigma_max] first so that alpha lies in [0, 1]."""
+    lo, hi = sigma_min ** (1.0 / rho), sigma_max ** (1.0 / rho)
+    return (sigma.clamp(sigma_min, sigma_max) ** (1.0 / rho) - lo) / (hi - lo)
+
+
+def noise_level(user_action: Tensor, probe_action: Tensor) -> Tensor:
+    """sigma_hat [B]: the RMS per-dimension displacement ||a_u - a_p||_2 / sqrt(A) (normalised units):
+    for a_u = a_0 + sigma z with z ~ N(0, I_A) and a_p ~ a_0 its expectation is ~ sigma."""
+    return (user_action - probe_action).norm(dim=-1) / math.sqrt(user_action.shape[-1])
+
+
+def rule_alpha(sigma_hat: Tensor, rule: AdaptiveRule, cap: float, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
+    """alpha [B] (float64) = min(cap, clip(round_T(sigma_to_alpha(gain * sigma_hat)), alpha_min, alpha_max)), in [0, 1],
+    round_T rounding to the nearest level t / (T - 1) of a T = grid_levels grid (the paper's alpha = t / T)."""
+    # The reference form of the rule; the copilot runs the same map as `alpha_levels` + `level_alpha`.
+    alpha = sigma_to_alpha(rule.gain * sigma_hat.double(), sigma_min, sigma_max, rho)
+    alpha = torch.round(alpha * (rule.grid_levels - 1)) / (rule.grid_levels - 1)
+    return alpha.clamp(rule.alpha_min, rule.alpha_max).clamp(0.0, min(cap, 1.0))
+
+
+def alpha_levels(rule: AdaptiveRule, sigma_min: float, sigma_max: float, rho: float) -> tuple[Tensor, Tensor]:
+    """(thresholds [K - 1] float32, levels [K] float64): `rule_alpha` precomputed as a lookup, once per copilot.
+
+    sigma_to_alpha is increasing, so rounding gain * sigma_hat's alpha to the grid is finding sigma_hat's
+    bucket among the sigmas of the grid's midpoints, divided by the gain: one `bucketize` per call instead
+    of ~10 elementwise ops (what dominates at batch 1). Gain 0: every sigma_hat falls in the first bucket."""
+    grid = torch.arange(rule.grid_levels, dtype=torch.float64) / (rule.grid_levels - 1)
+    mids = ((grid[1:] + grid[:-1]) / 2).tolist()
+    sigmas = [edm.alpha_to_sigma(m, sigma_min, sigma_max, rho) for m in mids]
+    thresholds = torch.tensor([x / rule.gain if rule.gain > 0 else math.inf for x in sigmas], dtype=torch.float32)
+    return thresholds, grid.clamp(rule.alpha_min, rule.alpha_max)
+
+
+def level_alpha(sigma_hat: Tensor, thresholds: Tensor, levels: Tensor, cap: float) -> Tensor:
+    """alpha [B] (float64) of each row: its bucket's level, at most `cap` (the `alpha` of `act`)."""
+    alpha = levels[torch.bucketize(sigma_hat, thresholds)]
+    return alpha.clamp(max=cap) if cap < 1.0 else alpha
+
+
+class AlphaChoice(NamedTuple):
+    """What the rule chose for a batch: alpha [B] (float64), sigma_hat [B] and the probe's action [B, A]
+    (both None for a constant rule, which makes no probe call)."""
+
+    alpha: Tensor
+    sigma_hat: Tensor | None
+    probe: Tensor | None
+
+
+class AdaptiveCSACopilot(Copilot):
+    """CSA (or CSA-dagger) with a per-row alpha from `AdaptiveRule`; `act`'s alpha is an upper bound.
+
+    Wraps a `CSACopilot` and calls its `_act` (already-validated float32 tensors), so the inputs are
+    validated once, by `Copilot.act`. `last_choice` is the `AlphaChoice` of the latest call (for plots / logs).
+    """
+
+    def __init__(self, csa: CSACopilot, rule: AdaptiveRule | None = None) -> None:
+        self.csa = csa
+        self.rule = rule if rule is not None else AdaptiveRule()
+        self.state_dim, self.action_dim, self.device = csa.state_dim, csa.action_dim, csa.device
+        self.name = CSA_DAGGER_ADAPTIVE if csa.dagger else CSA_ADAPTIVE
+        self.last_choice: AlphaChoice | None = None
+        self._thresholds, self._levels = (t.to(self.device) for t in alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho))
+        n = csa.normalizer  # sigma_hat in raw units: the normaliser's per-dim scale 2 / span, and 1 / sqrt(A)
+        self._scale = (2.0 / (n.action_max - n.action_min).clamp_min(1e-6) / math.sqrt(self.action_dim)).to(self.device)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, dagger: bool = False, device: str | torch.device = "cpu",
+                        rule: AdaptiveRule | None = None, scripted: bool = True) -> "AdaptiveCSACopilot":
+        """From a ConsistencyStudent checkpoint alone, as `CSACopilot.from_checkpoint`."""
+        return cls(CSACopilot.from_checkpoint(path, dagger=dagger, device=device, scripted=scripted), rule)
+
+    def choose_alpha(self, state: Tensor, user_action: Tensor, cap: float) -> AlphaChoice:
+        """The per-row alpha for validated float32 [B, S], [B, A] tensors (one probe call; none for a constant rule)."""
+        rule = self.rule
+        if rule.is_constant:
+            alpha = torch.full((user_action.shape[0],), min(rule.alpha_min, cap), dtype=torch.float64, device=user_action.device)
+            return AlphaChoice(alpha, None, None)
+        probe = self.csa._act(state, user_action, rule.probe_alpha)
+        sigma_hat = ((user_action - probe) * self._scale).norm(dim=-1)  # `noise_level` of the normalised actions
+        return AlphaChoice(level_alpha(sigma_hat, self._thresholds, self._levels, cap), sigma_hat, probe)
+
+    def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
+        choice = self.last_choice = self.choose_alpha(state, user_action, alpha)
+        alphas, probe = choice.alpha, choice.probe
+        levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
+        if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
+            return self._at(state, user_action, levels[0], probe)
+        out = user_action.clone()
+        for level in levels:
+            rows = alphas == level
+            out[rows] = self._at(state[rows], user_action[rows], level, probe[rows] if probe is not None else None)
+        return out
+
+    def _at(self, state: Tensor, user_action: Tensor, alpha: float, probe: Tensor | None) -> Tensor:
+        """CSA at one alpha; alpha 0 is a_u itself (as `Copilot.act`), the probe level reuses the probe."""
+        if alpha == 0.0:
+            return user_action
+        if probe is not None and alpha == self.rule.probe_alpha:
+            return probe
+        return self.csa._act(state, user_action, alpha)
+
+    def nfe(self, alpha: float) -> int:
+        """Student calls per act (at most): the probe and the call at the chosen level; 1 for a constant rule."""
+        if alpha == 0 or (self.rule.is_constant and min(self.rule.alpha_min, alpha) == 0):
+            return 0
+        return 1 if self.rule.is_constant else 2
+
+    def extra_calls(self, alpha: float) -> int:
+        """CSA-dagger's forward model, once per student call."""
+        return self.nfe(alpha) if self.csa.dagger else 0
+
+
+__all__ = ["GAIN", "GRID_LEVELS", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
+           "noise_level", "rule_alpha", "sigma_to_alpha"]

@@ -1,0 +1,159 @@
+"""Adaptive CSA (copilots/adaptive.py): alpha per row in [0, 1], deterministic, CSA itself under a
+constant rule, and usable by `evaluate` under its registered names."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
+from csa_lightning.copilots.adaptive import (AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level, rule_alpha,
+                                             sigma_to_alpha)
+from csa_lightning.diffusion import edm
+from csa_lightning.envs import env_spec
+from csa_lightning.evaluation.copilots import build_copilots
+from csa_lightning.evaluation.plan import EvaluationPlan
+from csa_lightning.evaluation.protocol import evaluate
+from csa_lightning.tasks import Task
+from helpers import tiny_checkpoints
+
+torch.set_num_threads(1)
+SCHEDULE = (edm.SIGMA_MIN, edm.SIGMA_MAX, edm.RHO)
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    return tiny_checkpoints(tmp_path_factory.mktemp("ckpt"), state_dim=8, action_dim=2)  # the lander's dims
+
+
+@pytest.fixture(scope="module")
+def csa(ckpts):
+    return {d: CSACopilot.from_checkpoint(ckpts["student"], dagger=d) for d in (False, True)}
+
+
+def batch(n=64, seed=0, scale=1.0):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(size=(n, 8)).astype(np.float32)
+    a = (scale * rng.uniform(-1, 1, size=(n, 2))).astype(np.float32)
+    return s, a
+
+
+def test_sigma_to_alpha_inverts_alpha_to_sigma():
+    alphas = np.linspace(0, 1, 11)
+    sigmas = torch.tensor([edm.alpha_to_sigma(a) for a in alphas], dtype=torch.float64)
+    np.testing.assert_allclose(sigma_to_alpha(sigmas, *SCHEDULE).numpy(), alphas, atol=1e-12)
+    assert sigma_to_alpha(torch.tensor([0.0, 1e9], dtype=torch.float64), *SCHEDULE).tolist() == [0.0, 1.0]
+
+
+@pytest.mark.parametrize("cap", [0.0, 0.3, 1.0])
+@pytest.mark.parametrize("rule", [AdaptiveRule(), AdaptiveRule(gain=2.0, alpha_min=0.1, alpha_max=0.6), AdaptiveRule(grid_levels=4)])
+def test_rule_alpha_stays_in_the_unit_interval_under_the_cap_and_grows_with_the_noise(cap, rule):
+    sigma_hat = torch.tensor([0.0, 1e-4, 0.05, 0.3, 0.8, 2.0, 1e3, 1e30])
+    for alpha in (rule_alpha(sigma_hat, rule, cap, *SCHEDULE), level_alpha(sigma_hat, *alpha_levels(rule, *SCHEDULE), cap)):
+        assert alpha.dtype == torch.float64 and ((alpha >= 0) & (alpha <= cap)).all()
+        assert ((alpha >= min(rule.alpha_min, cap)) & (alpha <= rule.alpha_max)).all()
+        assert (alpha.diff() >= 0).all()  # a noisier action is never assisted less
+        if cap == 1.0 and rule == AdaptiveRule():
+            assert alpha[0] == 0.0 and alpha[-1] == 1.0
+
+
+@pytest.mark.parametrize("rule", [AdaptiveRule(), AdaptiveRule(gain=2.0, alpha_min=0.1, alpha_max=0.6), AdaptiveRule(grid_levels=4)])
+def test_the_lookup_the_copilot_runs_is_the_reference_rule(rule):
+    sigma_hat = torch.cat([torch.rand(5000) * 3, torch.rand(5000).pow(8) * 0.1])
+    for cap in (1.0, 0.31):
+        np.testing.assert_allclose(level_alpha(sigma_hat, *alpha_levels(rule, *SCHEDULE), cap).numpy(),
+                                   rule_alpha(sigma_hat, rule, cap, *SCHEDULE).numpy(), atol=1e-12)
+
+
+def test_gain_zero_always_picks_alpha_min():
+    rule = AdaptiveRule(gain=0.0, alpha_min=0.2)
+    assert level_alpha(torch.tensor([0.0, 5.0]), *alpha_levels(rule, *SCHEDULE), 1.0).tolist() == [0.2, 0.2]
+
+
+def test_noise_level_is_the_rms_displacement():
+    a, p = torch.tensor([[0.3, -0.4]]), torch.zeros(1, 2)
+    assert noise_level(a, p).item() == pytest.approx(0.5 / np.sqrt(2))
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+def test_chosen_alpha_is_in_the_unit_interval_below_the_cap_and_deterministic(csa, dagger):
+    copilot = AdaptiveCSACopilot(csa[dagger])
+    s, a = batch()
+    s[:4] *= 1e3  # far outside the data: the alpha must still be a valid one
+    for cap in (1.0, 0.35):
+        out = copilot.act(s, a, cap)
+        first = copilot.last_choice.alpha.clone()
+        assert first.shape == (64,) and ((first >= 0) & (first <= cap)).all()
+        np.testing.assert_array_equal(copilot.act(s, a, cap), out)
+        assert torch.equal(copilot.last_choice.alpha, first)
+        choice = copilot.choose_alpha(torch.from_numpy(s), torch.from_numpy(a), cap)
+        assert torch.equal(choice.alpha, first) and choice.probe is not None and (choice.sigma_hat >= 0).all()
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+def test_each_row_is_csa_at_its_own_alpha(csa, dagger):
+    copilot = AdaptiveCSACopilot(csa[dagger])
+    s, a = batch(32, seed=1)
+    out = copilot.act(s, a, 1.0)
+    for i, alpha in enumerate(copilot.last_choice.alpha.tolist()):
+        expected = csa[dagger].act(s[i], a[i], alpha)
+        np.testing.assert_allclose(out[i], expected, atol=1e-6, err_msg=f"row {i}, alpha {alpha}")
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+@pytest.mark.parametrize("constant", [0.2, 0.45, 1.0])
+def test_a_constant_rule_is_the_fixed_csa_copilot(csa, dagger, constant):
+    copilot = AdaptiveCSACopilot(csa[dagger], AdaptiveRule.constant(constant))
+    s, a = batch(16, seed=2)
+    np.testing.assert_array_equal(copilot.act(s, a, 1.0), csa[dagger].act(s, a, constant))
+    np.testing.assert_array_equal(copilot.act(s, a, 0.3), csa[dagger].act(s, a, min(constant, 0.3)))  # alpha caps it
+    ts, ta = torch.from_numpy(s), torch.from_numpy(a)
+    assert torch.equal(copilot.act(ts, ta, 1.0), csa[dagger].act(ts, ta, constant))
+    assert copilot.nfe(1.0) == 1 and copilot.extra_calls(1.0) == int(dagger)
+
+
+def test_nfe_counts_the_probe_and_the_assisting_call(csa):
+    plain, dagger = AdaptiveCSACopilot(csa[False]), AdaptiveCSACopilot(csa[True])
+    assert (plain.nfe(0.0), plain.nfe(0.5), plain.extra_calls(0.5)) == (0, 2, 0)
+    assert (dagger.nfe(0.5), dagger.extra_calls(0.5)) == (2, 2)
+    assert (plain.name, dagger.name) == (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE)
+    s, a = batch(3)
+    np.testing.assert_array_equal(plain.act(s, a, 0.0), a)  # alpha 0: the user's action, as every copilot
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"probe_alpha": 1.5}, "probe_alpha must be a number in"),
+    ({"alpha_min": 0.6, "alpha_max": 0.5}, "alpha_min .* must not exceed alpha_max"),
+    ({"gain": -1.0}, "gain must be a finite number"),
+    ({"gain": float("nan")}, "gain must be a finite number"),
+    ({"grid_levels": 1}, "grid_levels must be an integer in"),
+    ({"probe_alpha": 0.0}, "probe_alpha must be > 0"),
+])
+def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        AdaptiveRule(**kwargs)
+
+
+def test_names_are_registered_and_built_from_a_student_checkpoint(ckpts):
+    for name in (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE):
+        assert name in COPILOT_NAMES and canonical_copilot_name(name) == name
+    built = build_copilots((CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE), {"student": ckpts["student"]}, env_spec("lander"))
+    assert isinstance(built[CSA_ADAPTIVE], AdaptiveCSACopilot) and not built[CSA_ADAPTIVE].csa.dagger
+    assert built[CSA_DAGGER_ADAPTIVE].csa.dagger
+
+
+def test_adaptive_copilot_runs_in_evaluate(tmp_path, ckpts):
+    plan = EvaluationPlan(
+        task=Task("lander", {"max_episode_steps": 40}, "heuristic"), out_dir=str(tmp_path), pilots={"noisy": 0.3},
+        copilots=("none", "csa", CSA_ADAPTIVE), alphas=(0.3, 1.0), seeds=(0,), selection_seeds=(1,),
+        episodes_per_seed=2, checkpoints={"student": ckpts["student"]}, latency_repeats=2, latency_warmup=1,
+    )
+    rows = evaluate(plan, progress=False)
+    adaptive = [r for r in rows if r["copilot"] == CSA_ADAPTIVE]
+    assert len(adaptive) == 1 and adaptive[0]["nfe"] == 2 and adaptive[0]["latency_ms_mean"] > 0
+    report = json.loads((tmp_path / "results.json").read_text())
+    assert report["copilots"][CSA_ADAPTIVE]["class"] == "AdaptiveCSACopilot"
+    assert CSA_ADAPTIVE in report["best_alpha"]["noisy"]
