@@ -8,9 +8,10 @@ from importlib import metadata
 PACKAGES = ("torch", "lightning", "torchrl", "tensordict", "gymnasium", "numpy", "mani-skill", "sapien")
 
 
-def library_versions() -> dict[str, str]:
+def library_versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
+    """Python's and each package's version ("not installed" when absent); `extra` adds packages."""
     versions = {"python": platform.python_version()}
-    for name in PACKAGES:
+    for name in PACKAGES + tuple(extra):
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

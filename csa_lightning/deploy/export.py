@@ -37,7 +37,6 @@ import logging
 import math
 import os
 import warnings
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -96,16 +95,6 @@ def file_sha256(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
-
-
-def versions() -> dict[str, str]:
-    out = library_versions()
-    for name in DEPLOY_PACKAGES:
-        try:
-            out[name] = importlib_metadata.version(name)
-        except importlib_metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 def load_copilot(checkpoint_path: str | os.PathLike, dagger: bool) -> tuple[CSACopilot, dict[str, Any]]:
@@ -214,7 +203,7 @@ def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], c
         "config_sha256": config_sha256(checkpoint) if checkpoint is not None else None,
         "checkpoint": os.path.basename(checkpoint_path) if checkpoint_path else None,
         "checkpoint_sha256": file_sha256(checkpoint_path) if checkpoint_path else None,
-        "versions": versions(),
+        "versions": library_versions(DEPLOY_PACKAGES),
         "opset": opset,
         "export_check": dict(check),
     }
