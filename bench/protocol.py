@@ -29,11 +29,16 @@ def main() -> None:
     p.add_argument("--episodes_per_seed", type=int, default=None)
     p.add_argument("--full_sweep", action="store_true", default=None)
     p.add_argument("--out_dir", default=None)
+    p.add_argument("--pilots", default=None, help="comma-separated subset of the config's pilots")
+    p.add_argument("--copilots", default=None, help="comma-separated copilots (default: the config's)")
+    p.add_argument("--alphas", default=None, help="comma-separated alphas (default: the config's)")
     ns = p.parse_args()
     configure_threads()
     pipe = Pipeline(ns.config)
     overrides = {"workers": ns.workers, "seeds": ns.seeds, "selection_seeds": ns.selection_seeds, "episodes_per_seed": ns.episodes_per_seed,
-                 "full_sweep": ns.full_sweep, "out_dir": ns.out_dir or os.path.join(pipe.run_dir, "eval_bench"), "progress": False}
+                 "full_sweep": ns.full_sweep, "pilot_names": ns.pilots.split(",") if ns.pilots else None,
+                 "copilots": ns.copilots.split(",") if ns.copilots else None,
+                 "alphas": [float(a) for a in ns.alphas.split(",")] if ns.alphas else None, "out_dir": ns.out_dir or os.path.join(pipe.run_dir, "eval_bench"), "progress": False}
     plan = pipe.evaluation_plan(overrides)
     t0 = time.perf_counter()
     from csa_lightning.evaluation.protocol import evaluate
