@@ -26,6 +26,7 @@ from typing import Any, Iterator, Sequence
 
 from lightning.pytorch.cli import LightningCLI
 
+from csa_lightning.arguments import config_path
 from csa_lightning.artefacts import ArtefactError, read_checkpoint
 from csa_lightning.atomic import ensure_writable
 from csa_lightning.datamodules import TransitionDataModule
@@ -73,7 +74,7 @@ class CSALightningCLI(LightningCLI):
         kwargs.setdefault("datamodule_class", TransitionDataModule)
         kwargs.setdefault("subclass_mode_model", True)
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
-        self._config_file = _config_file(kwargs.get("args"))
+        self._config_file = config_path(kwargs.get("args"))
         with import_policy():  # parsing, instantiation and the run (a --ckpt_path's hyperparameters name classes too)
             super().__init__(**kwargs)
 
@@ -141,16 +142,6 @@ def run_lightning_cli(args: Sequence[str]) -> CSALightningCLI:
 
 
 # --- helpers --------------------------------------------------------------------------------------
-def _config_file(args: Sequence[str] | None) -> str | None:
-    args = list(args or [])
-    for i, a in enumerate(args):
-        if a in ("--config", "-c") and i + 1 < len(args):
-            return args[i + 1]
-        if a.startswith("--config="):
-            return a.split("=", 1)[1]
-    return None
-
-
 def callables(node: Any, key: str = "") -> Iterator[tuple[str, Any]]:
     """(dotted key, value) of every function-like value in a parsed config (classes are not: their
     class_path is checked by the import policy and their type by the parser)."""

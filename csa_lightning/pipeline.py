@@ -31,6 +31,7 @@ from typing import Any, Sequence
 import yaml
 
 from csa_lightning.atomic import ensure_writable
+from csa_lightning.arguments import config_path  # noqa: F401  (re-exported for the entry point)
 from csa_lightning.artefacts import begin, completion_record, config_hash, finish, staging_root
 from csa_lightning.tasks import Task
 
@@ -42,15 +43,6 @@ STAGE_KEYS = {"config", "reuse", "args", "checkpoint", "checkpoint_every"}
 # a stage writes last.ckpt at least this often (steps), so that a killed stage resumes close to where
 # it stopped; a stage's `checkpoint_every:` overrides it (0: only the stage config's own checkpoints)
 CHECKPOINT_EVERY = 500
-
-
-def config_path(args: Sequence[str]) -> str | None:
-    for i, a in enumerate(args):
-        if a in ("--config", "-c") and i + 1 < len(args):
-            return args[i + 1]
-        if a.startswith("--config="):
-            return a.split("=", 1)[1]
-    return None
 
 
 def is_pipeline_config(path: str) -> bool:
