@@ -12,6 +12,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from csa_lightning.diffusion import schedule
+
 SIGMA_MIN = 0.002
 SIGMA_MAX = 80.0
 SIGMA_DATA = 0.5
@@ -114,6 +116,4 @@ def alpha_to_sigma(
     """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
-    lo, hi = sigma_min ** (1.0 / rho), sigma_max ** (1.0 / rho)
-    # eq. A.1 with i / (T - 1) = 1 - alpha (index 0 is sigma_max)
-    return float((hi + (1.0 - alpha) * (lo - hi)) ** rho)
+    return schedule.alpha_to_sigma(alpha, sigma_min, sigma_max, rho)

@@ -18,17 +18,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from csa_lightning import validation
+from csa_lightning.diffusion.schedule import alpha_to_sigma  # the torch-free home of edm.alpha_to_sigma's formula
 
 METADATA_PREFIX = "csa."
 FORMAT = 1  # csa.format written by csa_lightning.deploy.export
 DEFAULT_THREADS = 1  # batch-1 control: a thread pool costs more than it saves on a 256-wide MLP (bench/latency.py)
-
-
-def alpha_to_sigma(alpha: float, sigma_min: float, sigma_max: float, rho: float) -> float:
-    """`csa_lightning.diffusion.edm.alpha_to_sigma` without torch: the Karras level at t / T = alpha
-    (alpha = 0 is sigma_min, 1 is sigma_max). tests/test_export.py pins the two to each other."""
-    lo, hi = sigma_min ** (1.0 / rho), sigma_max ** (1.0 / rho)
-    return float((hi + (1.0 - alpha) * (lo - hi)) ** rho)
 
 
 def parse_metadata(props: Mapping[str, str], source: str = "the model") -> dict[str, Any]:
