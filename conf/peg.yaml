@@ -28,9 +28,9 @@ stages:
     config: conf/stages/student.yaml
     reuse: false
     # the pipeline passes the teacher / forward checkpoints (teacher_checkpoint, forward_checkpoint)
-    # each validation rolls 4 pilots x 2 variants x 3 alphas x 20 episodes of up to 200 steps
-    # (DEFAULT_EPS["peg"]): ~10 min on 2 idle cores; the stage config validates every 10 epochs, i.e.
-    # twice in its 2000 steps (~20 epochs of 200K at batch 2048)
+    args: [--trainer.check_val_every_n_epoch=20]   # one rollout validation, near the end of the 2000 steps
+    # (~21 epochs of 200K at batch 2048): each rolls 4 pilots x 2 variants x 4 alphas x 20 episodes of
+    # up to 200 steps (DEFAULT_EPS["peg"]) in one process, so a second one would cost more than it selects
   ddpm:                        # the predecessor's partial-diffusion baseline; artefact: {run_dir}/ddpm/checkpoints/last.ckpt
     config: conf/stages/ddpm.yaml
     reuse: true

@@ -139,11 +139,14 @@ def _fit(args: Sequence[str]) -> None:
 
     p = _parser("fit", "Run the whole chain of a pipeline config (collect, stages, evaluation).")
     p.add_argument("--force", default="", help="comma-separated stages to retrain even if their checkpoint exists")
+    p.add_argument("--stages", default=None,
+                   help="comma-separated stages to run (default: all); the others are neither trained nor checked")
+    p.add_argument("--skip_evaluate", action="store_true", help="stop after the stages (run `evaluate` later)")
     ns, extra = p.parse_known_args(args)
     pipe = Pipeline(ns.config, ns)
     if ns.print_config:
         return _print(pipe)
-    pipe.run(force=[s for s in ns.force.split(",") if s], extra_args=extra)
+    pipe.run(force=_csv(ns.force) or [], extra_args=extra, only=_csv(ns.stages), evaluate=not ns.skip_evaluate)
 
 
 def _collect(args: Sequence[str]) -> None:
@@ -175,6 +178,8 @@ def _evaluate(args: Sequence[str]) -> None:
     p.add_argument("--full_sweep", action="store_true", default=None,
                    help="also report every alpha on the reported seeds (the alpha-sweep figure); default: table mode")
     p.add_argument("--workers", type=int, default=None, help="processes for the episodes (default: the number of cores)")
+    p.add_argument("--fresh", action="store_true",
+                   help="rerun every work unit instead of reusing the finished ones kept in <out_dir>/units")
     p.add_argument("--student", default=None, help="student checkpoint (default: the pipeline's)")
     p.add_argument("--teacher", default=None)
     p.add_argument("--forward", default=None)
@@ -194,6 +199,7 @@ def _evaluate(args: Sequence[str]) -> None:
         "episodes_per_seed": ns.episodes_per_seed,
         "full_sweep": ns.full_sweep,
         "workers": ns.workers,
+        "resume": False if ns.fresh else None,
         "checkpoints": checkpoints or None,
         "out_dir": ns.out_dir,
     })

@@ -224,17 +224,23 @@ class Pipeline:
         except PermissionError as err:
             raise SystemExit(f"{self.path}: {err}") from None
 
-    def run(self, force: Sequence[str] = (), extra_args: Sequence[str] = ()) -> None:
+    def run(self, force: Sequence[str] = (), extra_args: Sequence[str] = (), only: Sequence[str] | None = None,
+            evaluate: bool = True) -> None:
+        """Collect, train the stages in order (`only`: just these, e.g. to train a baseline while the
+        evaluation of the others runs), then evaluate (unless `evaluate` is False)."""
         self.check_outputs()
-        unknown = [name for name in force if name not in self.stages]
-        if unknown:
-            raise SystemExit(f"--force {','.join(unknown)}: no such stage; stages: {list(self.stages)}")
+        for flag, names in (("--force", force), ("--stages", only or ())):
+            unknown = [name for name in names if name not in self.stages]
+            if unknown:
+                raise SystemExit(f"{flag} {','.join(unknown)}: no such stage; stages: {list(self.stages)}")
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         self.collect()
         timings["collect"] = time.perf_counter() - t0
         for name, stage in self.stages.items():
+            if only is not None and name not in only:
+                continue
             reuse = _boolean(stage.get("reuse", True), f"{self.path}: stages.{name}.reuse")
             if reuse and name not in force and self.reusable(name):
                 print(f"[csa] stage {name}: reusing {self.artefact(name)}", flush=True)
@@ -243,7 +249,7 @@ class Pipeline:
             t0 = time.perf_counter()
             self.fit_stage(name, extra_args)
             timings[name] = time.perf_counter() - t0
-        if self.cfg.get("evaluate"):
+        if evaluate and self.cfg.get("evaluate"):
             t0 = time.perf_counter()
             self.evaluate()
             timings["evaluate"] = time.perf_counter() - t0

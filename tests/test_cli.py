@@ -127,3 +127,23 @@ def test_help_lists_subcommands_and_print_config_works():
 def test_missing_dataset_is_a_clear_error(tmp_path):
     proc = cli("fit", "--config", "conf/stages/teacher.yaml", "--data.path", str(tmp_path / "none"))
     assert proc.returncode != 0 and "Collect it first" in proc.stderr
+
+
+def test_fit_stages_runs_only_the_named_stages(smoke, tmp_path):
+    """`fit --stages forward --skip_evaluate` retrains the forward model alone (e.g. a baseline trained
+    while the evaluation of the others runs): the other stages and the results are left as they are."""
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(smoke["run"], run_dir)
+    before = {p: p.stat().st_mtime_ns for p in (run_dir / "teacher", run_dir / "student", run_dir / "eval" / "results.json")}
+    forward = run_dir / "forward" / "checkpoints" / "last.ckpt"
+    old = forward.stat().st_mtime_ns
+    proc = cli("fit", "--config", "conf/smoke/lander.yaml", "--run_dir", str(run_dir), "--data_path", str(smoke["data"]),
+               "--stages", "forward", "--force", "forward", "--skip_evaluate")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "stage forward: training" in proc.stdout and "stage teacher" not in proc.stdout and "stage student" not in proc.stdout
+    assert forward.stat().st_mtime_ns != old
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+    proc = cli("fit", "--config", "conf/smoke/lander.yaml", "--run_dir", str(run_dir), "--stages", "forwrd")
+    assert proc.returncode != 0 and "forwrd" in proc.stderr and "no such stage" in proc.stderr

@@ -159,3 +159,47 @@ def test_calibrate_writes_curves(tmp_path, capsys):
         assert saved["eps_below_threshold"][name] == curve["eps_below_threshold"]
     assert report["eps_below_threshold"] == saved["eps_below_threshold"]
     assert "noisy" in capsys.readouterr().out
+
+
+def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, monkeypatch):
+    """A widened (or killed and restarted) evaluation reruns only the units it has not finished, with
+    the results of a fresh run; a unit file that is damaged, or whose checkpoint changed, is rerun."""
+    import shutil
+
+    import csa_lightning.evaluation.protocol as protocol
+
+    ran: list[str] = []
+    real_rollout = protocol.rollout
+
+    def counting_rollout(env, pilot, copilot, alpha, seeds, pilot_seed):
+        ran.append(type(copilot).__name__)
+        return real_rollout(env, pilot, copilot, alpha, seeds, pilot_seed)
+
+    monkeypatch.setattr(protocol, "rollout", counting_rollout)
+    ckpts = {k: str(shutil.copy(v, tmp_path / f"{k}.ckpt")) for k, v in checkpoints.items()}
+    kw = dict(checkpoints=ckpts, teacher_steps=4, workers=1)
+    out = tmp_path / "eval"
+    evaluate(plan(out, copilots=("none", "edm-teacher"), **kw), progress=False)
+    first = len(ran)
+    units = sorted((out / "units").glob("*.json"))
+    assert first > 0 and len(units) == first
+
+    ran.clear()  # adding a copilot runs only its units
+    evaluate(plan(out, copilots=("none", "edm-teacher", "ddpm"), **kw), progress=False)
+    assert ran and set(ran) == {"DDPMCopilot"}
+    widened = json.loads((out / "results.json").read_text())
+    evaluate(plan(tmp_path / "fresh", copilots=("none", "edm-teacher", "ddpm"), resume=False, **kw), progress=False)
+    fresh = json.loads((tmp_path / "fresh" / "results.json").read_text())
+    assert strip_nondeterministic(widened) == strip_nondeterministic(fresh)
+    assert not (tmp_path / "fresh" / "units").exists()
+
+    ran.clear()  # a damaged unit file is rerun, not trusted
+    units[0].write_text(units[0].read_text()[:40])
+    evaluate(plan(out, copilots=("none", "edm-teacher"), **kw), progress=False)
+    assert len(ran) == 1
+
+    ran.clear()  # new teacher weights: every teacher unit reruns, the bare surrogate's do not
+    torch.manual_seed(1)
+    save_random_checkpoint(EDMTeacher(8, 2, hidden_dim=32, num_layers=2), tmp_path / "teacher.ckpt")
+    evaluate(plan(out, copilots=("none", "edm-teacher"), **kw), progress=False)
+    assert ran and set(ran) == {"TeacherCopilot"}

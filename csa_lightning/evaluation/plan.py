@@ -23,7 +23,7 @@ from csa_lightning.validation import check_alpha
 PAPER_SEEDS, PAPER_EPISODES, SELECTION_SEEDS = 10, 30, 2
 NONE = "none"
 PLAN_KEYS = {"pilots", "pilot_names", "copilots", "alphas", "seeds", "episodes_per_seed", "selection_seeds",
-             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep", "pilot_kwargs"}
+             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep", "pilot_kwargs", "resume"}
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,7 @@ class EvaluationPlan:
     episodes_per_seed: int = PAPER_EPISODES
     checkpoints: Mapping[str, str] = field(default_factory=dict)  # stage -> checkpoint path
     full_sweep: bool = False  # also report every alpha on the reported seeds (the alpha-sweep figure)
+    resume: bool = True  # reuse finished units kept in <out_dir>/units (evaluation/unit_store.py)
     workers: int = 1  # processes for the work units (`evaluate --workers`, default there: the cores)
     device: str = "cpu"
     teacher_steps: int = 18  # EDM's Heun steps for the teacher copilot (Karras et al. 2022: 18)
@@ -140,7 +141,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
     if settings.get("env_kwargs"):
         task = Task(**{**task.to_dict(), "env_kwargs": settings["env_kwargs"]})
     kwargs: dict[str, Any] = {}
-    for key, cast in (("episodes_per_seed", int), ("teacher_steps", int), ("workers", int), ("device", str), ("full_sweep", bool)):
+    for key, cast in (("episodes_per_seed", int), ("teacher_steps", int), ("workers", int), ("device", str), ("full_sweep", bool), ("resume", bool)):
         if settings.get(key) is not None:
             kwargs[key] = cast(settings[key])
     try:

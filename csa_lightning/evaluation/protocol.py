@@ -27,6 +27,7 @@ from csa_lightning.evaluation.copilots import build_copilots, check_dims
 from csa_lightning.evaluation.plan import NONE, EvaluationPlan
 from csa_lightning.evaluation.report import plot_alpha_sweep, plot_fidelity, results_markdown
 from csa_lightning.evaluation.rollout import RolloutResult, rollout
+from csa_lightning.evaluation.unit_store import UnitStore
 from csa_lightning.evaluation.stats import aggregate, bootstrap_ci, paired_difference_ci
 from csa_lightning.pilots import make_pilot
 from csa_lightning.seeds import block_seeds, derived_seed, describe
@@ -108,19 +109,35 @@ def _process_pool(workers: int) -> Executor:
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
 
 
-def run_units(plan: EvaluationPlan, units: Sequence[Unit], runner: UnitRunner | None, executor: Executor | None, bar: Any) -> list[RolloutResult]:
-    """Results in the order of `units`, whichever process ran them."""
+def run_units(plan: EvaluationPlan, units: Sequence[Unit], runner: UnitRunner | None, executor: Executor | None, bar: Any,
+              store: UnitStore | None = None) -> list[RolloutResult]:
+    """Results in the order of `units`, whichever process ran them; units kept in `store` are not rerun,
+    and each unit that finishes is kept there at once (a kill loses only the units in flight)."""
+    results: list[RolloutResult | None] = [store.get(u) if store is not None else None for u in units]
+    bar.update(sum(r is not None for r in results))
+    todo = [i for i, r in enumerate(results) if r is None]
+
+    def keep(unit: Unit, result: RolloutResult) -> RolloutResult:
+        if store is not None:
+            store.put(unit, result)
+        bar.update(1)
+        return result
+
     if executor is None:
-        out = []
-        for unit in units:
+        for i in todo:
+            unit = units[i]
             bar.set_postfix_str(f"{unit.pilot} | {unit.copilot} | alpha={unit.alpha:g} | {unit.split}")
-            out.append(runner.run(unit))
-            bar.update(1)
-        return out
-    futures: list[Future] = [executor.submit(run_unit, plan, unit) for unit in units]
-    for f in futures:
-        f.add_done_callback(lambda _: bar.update(1))
-    return [f.result() for f in futures]
+            results[i] = keep(unit, runner.run(unit))
+        return results  # type: ignore[return-value]
+    def on_done(unit: Unit) -> Any:
+        return lambda f: keep(unit, f.result()) if f.exception() is None else None
+
+    futures: dict[int, Future] = {i: executor.submit(run_unit, plan, units[i]) for i in todo}
+    for i, f in futures.items():
+        f.add_done_callback(on_done(units[i]))
+    for i, f in futures.items():
+        results[i] = f.result()
+    return results  # type: ignore[return-value]
 
 
 # --- selection --------------------------------------------------------------------------------
@@ -200,19 +217,20 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
     selection_units = _units(plan, "selection", plan.selection_seeds, sweep_cells(plan, names)) if select else []
     sweep_report = plan.full_sweep or not select
     report_cells = len(sweep_cells(plan, names)) if sweep_report else len(names) * len(plan.pilots)
+    store = UnitStore(plan) if plan.resume and copilots is None else None
     own_pool = _process_pool(plan.workers) if parallel and executor is None else None
     pool = executor or own_pool
     try:
         with tqdm(total=len(selection_units) + report_cells * len(plan.seeds), disable=not progress, unit="batch",
                   desc=f"evaluate {plan.task.env}", dynamic_ncols=True) as bar:
-            selection_rows = _rows(plan, in_main, selection_units, run_units(plan, selection_units, local, pool, bar), plan.selection_seeds) if select else []
+            selection_rows = _rows(plan, in_main, selection_units, run_units(plan, selection_units, local, pool, bar, store), plan.selection_seeds) if select else []
             if select:
                 best = select_best_alpha(selection_rows)
                 cells = sweep_cells(plan, names) if plan.full_sweep else table_cells(plan, names, best)
             else:
                 cells = sweep_cells(plan, names)
             report_units = _units(plan, "report", plan.seeds, cells)
-            rows = _rows(plan, in_main, report_units, run_units(plan, report_units, local, pool, bar), plan.seeds)
+            rows = _rows(plan, in_main, report_units, run_units(plan, report_units, local, pool, bar, store), plan.seeds)
             if not select:
                 best = select_best_alpha(rows)
     finally:

@@ -1,0 +1,126 @@
+"""Finished work units on disk: a killed or widened evaluation reruns only what it has not done.
+
+A unit's outcome is fixed by what it reads (`protocol.py`: its episode seeds, the pilot's and the
+copilot's generators), so it can be kept. Each finished unit is written atomically to
+``<out_dir>/units/<key>.json``, where the key hashes everything its episodes depend on:
+
+* the task (env, env kwargs, expert), the pipeline seed, episodes per seed, device, teacher steps;
+* the unit (pilot, its eps and options, copilot, alpha, split, seed block);
+* the bytes of the checkpoints *that copilot* reads (adding a DDPM leaves the CSA units valid);
+* the source of the `csa_lightning` package and the versions of the libraries that step the envs.
+
+A file whose stored key differs, or that does not parse, is ignored and its unit rerun. Units are
+only kept for copilots built from checkpoints: copilot objects handed to `evaluate` have no
+identity to key them on. `EvaluationPlan.resume=False` (`evaluate --fresh`) ignores the store.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from csa_lightning.atomic import atomic_write_json
+from csa_lightning.copilots import CSA, CSA_ADAPTIVE, CSA_DAGGER, CSA_DAGGER_ADAPTIVE, DDPM, EDM_TEACHER, EDM_TEACHER_DAGGER, NONE
+from csa_lightning.evaluation.rollout import RolloutResult
+
+FORMAT = 1
+# the checkpoints each copilot reads (evaluation/copilots.py:build_copilots)
+STAGES_READ = {NONE: (), CSA: ("student",), CSA_DAGGER: ("student",), CSA_ADAPTIVE: ("student",),
+               CSA_DAGGER_ADAPTIVE: ("student",), EDM_TEACHER: ("teacher",), EDM_TEACHER_DAGGER: ("teacher", "forward"),
+               DDPM: ("ddpm",)}
+_ARRAYS = {"success": bool, "crash": bool, "timeout": bool, "episode_return": np.float64,
+           "episode_length": np.int64, "action_deviation": np.float64}
+
+
+@lru_cache(maxsize=None)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_digest(path: str) -> str:
+    """sha256 of a file's bytes (memoised per size and mtime: a plan hashes each checkpoint once)."""
+    st = Path(path).stat()
+    return _file_digest(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 over the package's Python source: any code change invalidates every kept unit."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _library_versions() -> dict[str, str]:
+    from csa_lightning.versions import library_versions
+
+    return library_versions()
+
+
+class UnitStore:
+    """Kept unit results of one plan, in ``<out_dir>/units``."""
+
+    def __init__(self, plan: Any) -> None:
+        self.folder = Path(plan.out_dir) / "units"
+        self.plan = plan
+        checkpoints = {}
+        for name in plan.copilots:
+            for stage in STAGES_READ.get(name, ()):
+                if stage in plan.checkpoints and stage not in checkpoints:
+                    checkpoints[stage] = file_digest(plan.checkpoints[stage])
+        self._checkpoints = checkpoints
+        self._common = {"format": FORMAT, "task": plan.task.to_dict(), "pipeline_seed": int(plan.pipeline_seed),
+                        "episodes_per_seed": int(plan.episodes_per_seed), "device": plan.device,
+                        "teacher_steps": int(plan.teacher_steps), "code": code_digest(), "libraries": _library_versions()}
+
+    def key(self, unit: Any) -> dict[str, Any]:
+        stages = STAGES_READ.get(unit.copilot)
+        if stages is None:
+            raise KeyError(f"no checkpoint list for copilot {unit.copilot!r}: add it to unit_store.STAGES_READ")
+        return {**self._common, "pilot": unit.pilot, "eps": float(self.plan.pilots[unit.pilot]),
+                "pilot_kwargs": self.plan.pilot_kwargs.get(unit.pilot, {}), "copilot": unit.copilot,
+                "alpha": float(unit.alpha), "split": unit.split, "seed": int(unit.seed),
+                "checkpoints": {s: self._checkpoints[s] for s in stages}}
+
+    def path(self, key: Mapping[str, Any]) -> Path:
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:32]
+        return self.folder / f"{digest}.json"
+
+    def get(self, unit: Any) -> RolloutResult | None:
+        key = self.key(unit)
+        try:
+            stored = json.loads(self.path(key).read_text())
+            if stored.get("key") != json.loads(json.dumps(key)):
+                return None
+            return result_from_dict(stored["result"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def put(self, unit: Any, result: RolloutResult) -> None:
+        key = self.key(unit)
+        atomic_write_json(str(self.path(key)), {"key": key, "result": result.to_dict()})
+
+
+def result_from_dict(d: Mapping[str, Any]) -> RolloutResult:
+    """The inverse of `RolloutResult.to_dict` (JSON floats round-trip exactly)."""
+    n = len(d["seeds"])
+    arrays = {k: np.asarray(d[k], dtype=t) for k, t in _ARRAYS.items()}
+    if any(a.shape != (n,) for a in arrays.values()):
+        raise ValueError("a kept unit's arrays do not match its seeds")
+    return RolloutResult(seeds=[int(s) for s in d["seeds"]], copilot_seconds=float(d["copilot_seconds"]),
+                         copilot_calls=int(d["copilot_calls"]), **arrays)
+
+
+__all__ = ["STAGES_READ", "UnitStore", "code_digest", "file_digest", "result_from_dict"]
