@@ -137,8 +137,17 @@ class CSALightningCLI(LightningCLI):
 
 
 def run_lightning_cli(args: Sequence[str]) -> CSALightningCLI:
-    """Run LightningCLI in-process; returns the CLI object (its .trainer, .model, .datamodule)."""
-    return CSALightningCLI(args=list(args))
+    """Run LightningCLI in-process; returns the CLI object (its .trainer, .model, .datamodule).
+
+    `args` are the whole command line of this stage, so sys.argv is hidden from LightningCLI meanwhile
+    (it warns when it sees both, and the pipeline's own flags are not the stage's)."""
+    import sys
+
+    argv, sys.argv = sys.argv, sys.argv[:1]
+    try:
+        return CSALightningCLI(args=list(args))
+    finally:
+        sys.argv = argv
 
 
 # --- helpers --------------------------------------------------------------------------------------

@@ -191,6 +191,7 @@ def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, m
     evaluate(plan(tmp_path / "fresh", copilots=("none", "edm-teacher", "ddpm"), resume=False, **kw), progress=False)
     fresh = json.loads((tmp_path / "fresh" / "results.json").read_text())
     assert strip_nondeterministic(widened) == strip_nondeterministic(fresh)
+    assert widened["cost"]["units"] == fresh["cost"]["units"] > 0 and fresh["cost"]["cpu_seconds"] > 0
     assert not (tmp_path / "fresh" / "units").exists()
 
     ran.clear()  # a damaged unit file is rerun, not trusted

@@ -10,7 +10,8 @@ pilot's generator and a stochastic copilot's generator are fixed by the unit alo
 numbers across copilots), so units can run in any order, in any process, and give the same
 results: `workers=N` runs them in N processes, and any `concurrent.futures.Executor` can be passed
 instead (e.g. `dask.distributed.Client(...).get_executor()` for a cluster). Same plan -> identical
-results.json apart from the fields listed in its ``nondeterministic_fields`` (latency).
+results.json apart from the fields listed in its ``nondeterministic_fields`` (latency) and its
+``cost`` (the CPU and wall seconds of the units).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from csa_lightning.seeds import block_seeds, derived_seed, describe
 from csa_lightning.versions import device_info, library_versions
 
 LATENCY_FIELDS = ("latency_ms_mean", "latency_ms_std")
+COST_FIELD = "cost"  # CPU / wall seconds of the work units: a timing, so not part of the reproducible results
 RESULT_FILES = ("results.json", "results.md", "alpha_sweep.png", "fidelity.png")
 
 
@@ -223,14 +225,17 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
     try:
         with tqdm(total=len(selection_units) + report_cells * len(plan.seeds), disable=not progress, unit="batch",
                   desc=f"evaluate {plan.task.env}", dynamic_ncols=True) as bar:
-            selection_rows = _rows(plan, in_main, selection_units, run_units(plan, selection_units, local, pool, bar, store), plan.selection_seeds) if select else []
+            selection_results = run_units(plan, selection_units, local, pool, bar, store) if select else []
+            selection_rows = _rows(plan, in_main, selection_units, selection_results, plan.selection_seeds) if select else []
             if select:
                 best = select_best_alpha(selection_rows)
                 cells = sweep_cells(plan, names) if plan.full_sweep else table_cells(plan, names, best)
             else:
                 cells = sweep_cells(plan, names)
             report_units = _units(plan, "report", plan.seeds, cells)
-            rows = _rows(plan, in_main, report_units, run_units(plan, report_units, local, pool, bar, store), plan.seeds)
+            report_results = run_units(plan, report_units, local, pool, bar, store)
+            rows = _rows(plan, in_main, report_units, report_results, plan.seeds)
+            all_results = [*selection_results, *report_results]
             if not select:
                 best = select_best_alpha(rows)
     finally:
@@ -245,8 +250,18 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
             latency[key] = _latency(in_main[row["copilot"]], row["copilot"], row["alpha"], plan.latency_repeats, plan.latency_warmup)
         row["latency_ms_mean"], row["latency_ms_std"] = latency[key]
     report = _report(plan, in_main, names, rows, selection_rows, best, select)
+    report[COST_FIELD] = _cost(all_results)
     write_outputs(plan.out_dir, report)
     return rows
+
+
+def _cost(results: Sequence[RolloutResult]) -> dict[str, Any]:
+    """What the units cost where they ran (kept units included): CPU seconds / N is about the wall
+    time with N workers on N idle cores, whatever else shared the machine meanwhile."""
+    return {"units": len(results), "episodes": int(sum(len(r.seeds) for r in results)),
+            "cpu_seconds": round(sum(r.cpu_seconds for r in results), 1),
+            "wall_seconds": round(sum(r.wall_seconds for r in results), 1),
+            "note": "sums over the work units, each in its own process; cpu_seconds / N ~ wall time with N workers on N idle cores"}
 
 
 def _alpha_selection(plan: EvaluationPlan, select: bool) -> str:
@@ -352,7 +367,7 @@ def load_results(out_dir: str) -> dict[str, Any]:
 def strip_nondeterministic(report: Mapping[str, Any]) -> dict[str, Any]:
     """results.json without the latency fields: what must be identical for the same arguments."""
     fields = set(report.get("nondeterministic_fields", LATENCY_FIELDS))
-    out = dict(report)
+    out = {k: v for k, v in report.items() if k != COST_FIELD}
     for key in ("rows", "selection_rows"):
         out[key] = [{k: v for k, v in r.items() if k not in fields} for r in report.get(key, [])]
     return out

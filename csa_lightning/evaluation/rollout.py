@@ -27,6 +27,8 @@ class RolloutResult:
     action_deviation: np.ndarray  # mean over steps of ||a_user - a_copilot||_2
     copilot_seconds: float  # wall time spent inside copilot.act
     copilot_calls: int
+    cpu_seconds: float = 0.0  # this process's CPU time for the whole batch (what it costs on an idle core)
+    wall_seconds: float = 0.0
 
     def summary(self) -> dict[str, float]:
         return {
@@ -47,6 +49,7 @@ def rollout(env: BatchedEnv, pilot: Pilot, copilot: Copilot | None, alpha: float
     """Run len(seeds) episodes (== env.num_envs) to the end; one copilot call per step for all live episodes."""
     seeds = [int(s) for s in seeds]
     n = len(seeds)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
     obs = env.reset(seeds)
     pilot.reset(n, pilot_seed)
     done = np.zeros(n, dtype=bool)
@@ -85,4 +88,6 @@ def rollout(env: BatchedEnv, pilot: Pilot, copilot: Copilot | None, alpha: float
         action_deviation=deviation / np.maximum(lengths, 1),
         copilot_seconds=copilot_seconds,
         copilot_calls=calls,
+        cpu_seconds=time.process_time() - cpu0,
+        wall_seconds=time.perf_counter() - wall0,
     )

@@ -120,7 +120,8 @@ def result_from_dict(d: Mapping[str, Any]) -> RolloutResult:
     if any(a.shape != (n,) for a in arrays.values()):
         raise ValueError("a kept unit's arrays do not match its seeds")
     return RolloutResult(seeds=[int(s) for s in d["seeds"]], copilot_seconds=float(d["copilot_seconds"]),
-                         copilot_calls=int(d["copilot_calls"]), **arrays)
+                         copilot_calls=int(d["copilot_calls"]), cpu_seconds=float(d.get("cpu_seconds", 0.0)),
+                         wall_seconds=float(d.get("wall_seconds", 0.0)), **arrays)
 
 
 __all__ = ["STAGES_READ", "UnitStore", "code_digest", "file_digest", "result_from_dict"]
