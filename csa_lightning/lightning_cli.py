@@ -139,15 +139,9 @@ class CSALightningCLI(LightningCLI):
 def run_lightning_cli(args: Sequence[str]) -> CSALightningCLI:
     """Run LightningCLI in-process; returns the CLI object (its .trainer, .model, .datamodule).
 
-    `args` are the whole command line of this stage, so sys.argv is hidden from LightningCLI meanwhile
-    (it warns when it sees both, and the pipeline's own flags are not the stage's)."""
-    import sys
-
-    argv, sys.argv = sys.argv, sys.argv[:1]
-    try:
-        return CSALightningCLI(args=list(args))
-    finally:
-        sys.argv = argv
+    sys.argv is left as it is, although LightningCLI warns when it sees both `args` and a command line:
+    DDP relaunches the other ranks from sys.argv (hiding it hung a two-process run)."""
+    return CSALightningCLI(args=list(args))
 
 
 # --- helpers --------------------------------------------------------------------------------------
