@@ -23,6 +23,7 @@ import pickle
 import re
 import shutil
 import time
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -64,6 +65,24 @@ def read_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> dict[s
     if not isinstance(content, dict):
         raise ArtefactError(f"the {what} {name} holds a {type(content).__name__}, not a checkpoint (a dict of weights and settings)")
     return content
+
+
+@lru_cache(maxsize=None)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes: which weights a result, export or session came from.
+
+    Memoised per (resolved path, size, mtime): an evaluation keys hundreds of units on the same
+    checkpoints and hashes each file once; a rewritten file has a new mtime and is hashed again."""
+    st = Path(path).stat()
+    return _sha256(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 
 
 def _first_sentence(err: BaseException) -> str:

@@ -43,6 +43,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_bytes
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
@@ -87,14 +88,6 @@ def config_sha256(checkpoint: Mapping[str, Any]) -> str:
     """SHA-256 of the training config: the Lightning hyper-parameters and the `csa` checkpoint metadata."""
     config = {"hyper_parameters": dict(checkpoint.get("hyper_parameters", {})), "csa": checkpoint["csa"]}
     return hashlib.sha256(_json(config).encode()).hexdigest()
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def load_copilot(checkpoint_path: str | os.PathLike, dagger: bool) -> tuple[CSACopilot, dict[str, Any]]:

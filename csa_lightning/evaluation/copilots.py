@@ -17,39 +17,47 @@ def canonical_names(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:
         raise SystemExit(str(err)) from None
 
 
+# the checkpoints (pipeline stages) each copilot is built from: `build_copilots` can read no other,
+# and the unit store keys a copilot's kept results on exactly these files
+CHECKPOINTS_READ: dict[str, tuple[str, ...]] = {
+    NONE: (), CSA: ("student",), CSA_DAGGER: ("student",), CSA_ADAPTIVE: ("student",), CSA_DAGGER_ADAPTIVE: ("student",),
+    EDM_TEACHER: ("teacher",), EDM_TEACHER_DAGGER: ("teacher", "forward"), DDPM: ("ddpm",),
+}
+
+
 def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec: EnvSpec, device: str = "cpu",
                    teacher_steps: int = 18, seed: int = 0) -> dict[str, Copilot]:
     """name -> Copilot; a copilot whose checkpoint is missing or of other dims is a clear error."""
-    names = canonical_names(names)
-
-    def ckpt(stage: str) -> str:
-        if stage not in checkpoints:
-            raise SystemExit(f"no {stage} checkpoint for the evaluation: pass --{stage} <path> or add a {stage} stage")
-        return str(checkpoints[stage])
-
     copilots: dict[str, Copilot] = {}
-    for name in names:
+    for name in canonical_names(names):
+        paths = [_checkpoint(checkpoints, stage) for stage in CHECKPOINTS_READ[name]]
         if name == NONE:
             copilots[name] = NoCopilot(spec.state_dim, spec.action_dim)
         elif name in (CSA, CSA_DAGGER):
             from csa_lightning.copilots.csa import CSACopilot
 
-            copilots[name] = CSACopilot.from_checkpoint(ckpt("student"), dagger=name == CSA_DAGGER, device=device)
+            copilots[name] = CSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER, device=device)
         elif name in (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE):  # alpha per step; the swept alpha is its upper bound
             from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
 
-            copilots[name] = AdaptiveCSACopilot.from_checkpoint(ckpt("student"), dagger=name == CSA_DAGGER_ADAPTIVE, device=device)
+            copilots[name] = AdaptiveCSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER_ADAPTIVE, device=device)
         elif name in (EDM_TEACHER, EDM_TEACHER_DAGGER):
             from csa_lightning.copilots.teacher import TeacherCopilot
 
-            dagger = name == EDM_TEACHER_DAGGER
-            copilots[name] = TeacherCopilot.from_checkpoint(ckpt("teacher"), ckpt("forward") if dagger else None, dagger=dagger, steps=teacher_steps, device=device)
+            forward = paths[1] if name == EDM_TEACHER_DAGGER else None
+            copilots[name] = TeacherCopilot.from_checkpoint(paths[0], forward, dagger=forward is not None, steps=teacher_steps, device=device)
         elif name == DDPM:
             from csa_lightning.copilots.ddpm import DDPMCopilot
 
-            copilots[name] = DDPMCopilot.from_checkpoint(ckpt("ddpm"), device=device, seed=seed)
+            copilots[name] = DDPMCopilot.from_checkpoint(paths[0], device=device, seed=seed)
     check_dims(copilots, spec)
     return copilots
+
+
+def _checkpoint(checkpoints: Mapping[str, str], stage: str) -> str:
+    if stage not in checkpoints:
+        raise SystemExit(f"no {stage} checkpoint for the evaluation: pass --{stage} <path> or add a {stage} stage")
+    return str(checkpoints[stage])
 
 
 def check_dims(copilots: Mapping[str, Copilot], spec: EnvSpec) -> None:

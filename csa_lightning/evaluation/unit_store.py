@@ -6,7 +6,8 @@ copilot's generators), so it can be kept. Each finished unit is written atomical
 
 * the task (env, env kwargs, expert), the pipeline seed, episodes per seed, device, teacher steps;
 * the unit (pilot, its eps and options, copilot, alpha, split, seed block);
-* the bytes of the checkpoints *that copilot* reads (adding a DDPM leaves the CSA units valid);
+* the bytes of the checkpoints *that copilot* reads (`copilots.CHECKPOINTS_READ`: adding a DDPM
+  leaves the CSA units valid);
 * the source of the `csa_lightning` package and the versions of the libraries that step the envs.
 
 A file whose stored key differs, or that does not parse, is ignored and its unit rerun. Units are
@@ -24,32 +25,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_json
-from csa_lightning.copilots import CSA, CSA_ADAPTIVE, CSA_DAGGER, CSA_DAGGER_ADAPTIVE, DDPM, EDM_TEACHER, EDM_TEACHER_DAGGER, NONE
+from csa_lightning.evaluation.copilots import CHECKPOINTS_READ
 from csa_lightning.evaluation.rollout import RolloutResult
+from csa_lightning.versions import library_versions
 
 FORMAT = 1
-# the checkpoints each copilot reads (evaluation/copilots.py:build_copilots)
-STAGES_READ = {NONE: (), CSA: ("student",), CSA_DAGGER: ("student",), CSA_ADAPTIVE: ("student",),
-               CSA_DAGGER_ADAPTIVE: ("student",), EDM_TEACHER: ("teacher",), EDM_TEACHER_DAGGER: ("teacher", "forward"),
-               DDPM: ("ddpm",)}
 _ARRAYS = {"success": bool, "crash": bool, "timeout": bool, "episode_return": np.float64,
            "episode_length": np.int64, "action_deviation": np.float64}
-
-
-@lru_cache(maxsize=None)
-def _file_digest(path: str, size: int, mtime_ns: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def file_digest(path: str) -> str:
-    """sha256 of a file's bytes (memoised per size and mtime: a plan hashes each checkpoint once)."""
-    st = Path(path).stat()
-    return _file_digest(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 
 
 @lru_cache(maxsize=1)
@@ -63,12 +47,6 @@ def code_digest() -> str:
     return h.hexdigest()
 
 
-def _library_versions() -> dict[str, str]:
-    from csa_lightning.versions import library_versions
-
-    return library_versions()
-
-
 class UnitStore:
     """Kept unit results of one plan, in ``<out_dir>/units``."""
 
@@ -77,18 +55,16 @@ class UnitStore:
         self.plan = plan
         checkpoints = {}
         for name in plan.copilots:
-            for stage in STAGES_READ.get(name, ()):
+            for stage in CHECKPOINTS_READ.get(name, ()):
                 if stage in plan.checkpoints and stage not in checkpoints:
-                    checkpoints[stage] = file_digest(plan.checkpoints[stage])
+                    checkpoints[stage] = file_sha256(plan.checkpoints[stage])
         self._checkpoints = checkpoints
         self._common = {"format": FORMAT, "task": plan.task.to_dict(), "pipeline_seed": int(plan.pipeline_seed),
                         "episodes_per_seed": int(plan.episodes_per_seed), "device": plan.device,
-                        "teacher_steps": int(plan.teacher_steps), "code": code_digest(), "libraries": _library_versions()}
+                        "teacher_steps": int(plan.teacher_steps), "code": code_digest(), "libraries": library_versions()}
 
     def key(self, unit: Any) -> dict[str, Any]:
-        stages = STAGES_READ.get(unit.copilot)
-        if stages is None:
-            raise KeyError(f"no checkpoint list for copilot {unit.copilot!r}: add it to unit_store.STAGES_READ")
+        stages = CHECKPOINTS_READ[unit.copilot]
         return {**self._common, "pilot": unit.pilot, "eps": float(self.plan.pilots[unit.pilot]),
                 "pilot_kwargs": self.plan.pilot_kwargs.get(unit.pilot, {}), "copilot": unit.copilot,
                 "alpha": float(unit.alpha), "split": unit.split, "seed": int(unit.seed),
@@ -124,4 +100,4 @@ def result_from_dict(d: Mapping[str, Any]) -> RolloutResult:
                          wall_seconds=float(d.get("wall_seconds", 0.0)), **arrays)
 
 
-__all__ = ["STAGES_READ", "UnitStore", "code_digest", "file_digest", "result_from_dict"]
+__all__ = ["UnitStore", "code_digest", "result_from_dict"]

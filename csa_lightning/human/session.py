@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_directory, atomic_write_json
 from csa_lightning.versions import library_versions
 
@@ -65,10 +66,7 @@ STEP_FIELDS: dict[str, tuple[torch.dtype, str | None]] = {
 
 def checkpoint_record(path: str | os.PathLike, name: str, dagger: bool) -> dict[str, Any]:
     """What a session records about its copilot: the file, its sha256 (which weights flew) and the variant."""
-    import hashlib
-
-    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    return {"checkpoint": os.fspath(path), "sha256": digest, "name": name, "dagger": bool(dagger)}
+    return {"checkpoint": os.fspath(path), "sha256": file_sha256(path), "name": name, "dagger": bool(dagger)}
 
 
 class SessionError(ValueError):
