@@ -19,6 +19,7 @@ import os
 import shutil
 import signal
 import tempfile
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -37,12 +38,44 @@ def failpoint(point: str, path: str | os.PathLike = "") -> None:
         os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
 
 
+def _temp_prefix(path: str) -> str:
+    return f".{os.path.basename(path)}."
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # another user's process (or not a pid): leave its file alone
+    return True
+
+
+def remove_stale_temps(path: str | os.PathLike) -> None:
+    """Delete the temp files of `path` left by writers that were killed before their rename.
+
+    A temp file is named ``.<name>.<pid>-<random>.tmp``; one whose process no longer runs can never
+    be renamed in, so it is only disk (a killed checkpoint write leaves the whole checkpoint). Files
+    of live processes (a concurrent writer of the same path) are kept."""
+    path = os.fspath(path)
+    prefix = _temp_prefix(path)
+    folder = Path(os.path.dirname(os.path.abspath(path)))
+    for tmp in folder.glob(f"{glob_escape(prefix)}*.tmp"):
+        pid = tmp.name[len(prefix):].partition("-")[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write to a temp file in the same folder, fsync, then rename over `path`."""
+    """Write to a temp file in the same folder, fsync, then rename over `path` (and first remove the
+    temp files that killed writers left there, `remove_stale_temps`)."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+    remove_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{_temp_prefix(path)}{os.getpid()}-", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -156,5 +189,6 @@ __all__ = [
     "atomic_write_text",
     "ensure_writable",
     "failpoint",
+    "remove_stale_temps",
     "swap_directory",
 ]

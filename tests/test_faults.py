@@ -221,6 +221,7 @@ def test_every_pipeline_stage_survives_kills(tmp_path):
     f.survived(rc == 0 and json.loads((run_dir / "eval" / "results.json").read_text())["rows"], out[-3000:])
     assert all(stage_loads(run_dir / s, n) for s, n in STEPS.items())
     assert not list(run_dir.glob("*.old-*")) and not list(run_dir.glob("*.tmp-*"))
+    assert not list((run_dir / "eval").glob(".results.json.*.tmp")), "the killed writer's temp file should be removed by the next write"
 
 
 def test_collect_overwrite_killed_mid_swap_keeps_the_old_dataset(tmp_path):
@@ -279,3 +280,19 @@ def test_a_resumed_rl_run_keeps_a_better_expert_exported_after_its_last_checkpoi
     torch.save({"format": "expert", "meta": {"eval": {"success": 50.0, "env_steps": 150}}}, tmp_path / "expert.pt")
     run = Run("sac", "f", "lander", str(tmp_path), 200, 0, RunSettings(eval_every=0, checkpoint_every=0, log_every=0), {})
     assert run.env_steps == 100 and run.best["success"] == 50.0
+
+
+def test_a_write_removes_the_temp_files_of_killed_writers_only(tmp_path):
+    from csa_lightning.atomic import atomic_write_text
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    target = tmp_path / "results.json"
+    stale = tmp_path / f".results.json.{dead.pid}-abc.tmp"  # what a writer killed before its rename leaves
+    live = tmp_path / f".results.json.{os.getppid()}-def.tmp"  # a writer still running
+    other = tmp_path / f".other.json.{dead.pid}-ghi.tmp"  # another file's
+    for p in (stale, live, other):
+        p.write_text("partial")
+    atomic_write_text(target, "done")
+    assert target.read_text() == "done"
+    assert not stale.exists() and live.exists() and other.exists()
