@@ -79,3 +79,26 @@ def test_collection_is_reproducible(tmp_path):
     da, db = TransitionDataModule(str(a)).data, TransitionDataModule(str(b)).data
     torch.testing.assert_close(da["action"].clone(), db["action"].clone())
     assert json.loads((a / "metadata.json").read_text())["episodes_tried"] == json.loads((b / "metadata.json").read_text())["episodes_tried"]
+
+
+def test_successful_episodes_keeps_whole_successful_episodes_across_batches():
+    from csa_lightning.datamodules.collection import BATCH_KEYS, SuccessfulEpisodes
+
+    def batch(steps, done, success):  # one env; each step's fields carry its global step number
+        steps = np.asarray(steps)[None]
+        fields = {k: steps[..., None].astype(np.float32) for k in BATCH_KEYS}
+        fields["reward"] = fields["reward"][..., 0]
+        fields["episode_seed"] = steps.astype(np.int64)
+        return fields, np.asarray(done, bool)[None], np.asarray(success, bool)[None]
+
+    kept = SuccessfulEpisodes(num_envs=1, num_transitions=6)
+    # steps 0-2: an episode that succeeds at 2, then 3-4 one that fails at 4, then 5 opens an episode ...
+    kept.add(*batch([0, 1, 2, 3, 4, 5], [0, 0, 1, 0, 1, 0], [0, 0, 1, 0, 0, 0]))
+    assert (kept.kept, kept.tried, kept.succeeded) == (3, 2, 1) and not kept.full
+    # ... that spans into this batch and succeeds at 7; 8-9 would succeed but only 6 transitions are asked for
+    kept.add(*batch([6, 7, 8, 9], [0, 1, 0, 1], [0, 1, 0, 1]))
+    data = kept.tensordict()
+    assert kept.full and kept.kept == 6 and len(data) == 6
+    assert data["episode_seed"].tolist() == [0, 1, 2, 5, 6, 7]  # the failed episode (3, 4) is gone; 5-7 is whole
+    assert data["episode"].tolist() == [0, 0, 0, 1, 1, 1]
+    assert data["action"].dtype == torch.float32 and data["next", "observation"][:, 0].tolist() == [0, 1, 2, 5, 6, 7]

@@ -130,69 +130,28 @@ def collect(
     torchrl_env = TorchRLBatchedEnv(batched, seed=seed)
     collector = Collector(torchrl_env, policy, frames_per_batch=num_envs * frames_per_env, total_frames=-1)
 
-    keep: dict[str, list[np.ndarray]] = {k: [] for k in ("observation", "action", "next_observation", "goal", "episode", "reward", "episode_seed")}
-    partial: list[dict[str, list[np.ndarray]]] = [_empty() for _ in range(num_envs)]
-    kept = tried = succeeded = 0
+    episodes = SuccessfulEpisodes(num_envs, num_transitions)
     start = time.perf_counter()
     bar = tqdm(total=num_transitions, desc=f"collect {env}/{expert}", unit="tr", disable=not progress, dynamic_ncols=True)
     try:
         for batch in collector:
             batch = batch.reshape(num_envs, -1) if batch.ndim == 1 else batch
-            obs = batch["observation"].numpy()
-            goal = batch["goal"].numpy()
-            act = batch["action"].numpy()
-            nxt = batch["next", "observation"].numpy()
-            rew = batch["next", "reward"].numpy()[..., 0]
-            done = batch["next", "done"].numpy()[..., 0]
-            success = batch["next", "success"].numpy()[..., 0]
-            ep_seed = batch["episode_seed"].numpy()[..., 0]
-            for i in range(num_envs):
-                t0 = 0
-                ends = np.flatnonzero(done[i])
-                for t_end in list(ends) + [done.shape[1] - 1]:
-                    if t_end < t0:
-                        continue
-                    seg = slice(t0, t_end + 1)
-                    p = partial[i]
-                    p["observation"].append(obs[i, seg]); p["action"].append(act[i, seg]); p["next_observation"].append(nxt[i, seg])
-                    p["goal"].append(goal[i, seg]); p["reward"].append(rew[i, seg]); p["episode_seed"].append(ep_seed[i, seg])
-                    if done[i, t_end] and kept < num_transitions:
-                        tried += 1
-                        if success[i, t_end]:
-                            succeeded += 1
-                            n_new = min(sum(len(x) for x in p["action"]), num_transitions - kept)
-                            for k in p:
-                                keep[k].append(np.concatenate(p[k])[:n_new])
-                            keep["episode"].append(np.full(n_new, succeeded - 1, dtype=np.int64))
-                            kept += n_new
-                            bar.update(n_new)
-                        partial[i] = _empty()
-                    t0 = t_end + 1
-            bar.set_postfix(episodes=tried, success=f"{100.0 * succeeded / max(tried, 1):.0f}%")
-            if kept >= num_transitions:
+            before = episodes.kept
+            episodes.add(_fields(batch), done=batch["next", "done"].numpy()[..., 0], success=batch["next", "success"].numpy()[..., 0])
+            bar.update(episodes.kept - before)
+            bar.set_postfix(episodes=episodes.tried, success=f"{100.0 * episodes.succeeded / max(episodes.tried, 1):.0f}%")
+            if episodes.full:
                 break
-            if max_episodes is not None and tried >= max_episodes:
-                raise RuntimeError(f"only {kept} of {num_transitions} transitions after {tried} episodes: is the expert succeeding?")
-            if tried >= 50 and succeeded == 0:
-                raise RuntimeError(f"the {expert!r} expert failed all of its first {tried} episodes on {env!r}: check the expert")
+            if max_episodes is not None and episodes.tried >= max_episodes:
+                raise RuntimeError(f"only {episodes.kept} of {num_transitions} transitions after {episodes.tried} episodes: is the expert succeeding?")
+            if episodes.tried >= 50 and episodes.succeeded == 0:
+                raise RuntimeError(f"the {expert!r} expert failed all of its first {episodes.tried} episodes on {env!r}: check the expert")
     finally:
         bar.close()
         collector.shutdown()
         batched.close()
     elapsed = time.perf_counter() - start
-
-    data = TensorDict(
-        {
-            "observation": torch.from_numpy(np.concatenate(keep["observation"])).float(),
-            "action": torch.from_numpy(np.concatenate(keep["action"])).float(),
-            "goal": torch.from_numpy(np.concatenate(keep["goal"])).float(),
-            "episode": torch.from_numpy(np.concatenate(keep["episode"])),
-            "reward": torch.from_numpy(np.concatenate(keep["reward"])).float(),
-            "episode_seed": torch.from_numpy(np.concatenate(keep["episode_seed"])),
-            "next": TensorDict({"observation": torch.from_numpy(np.concatenate(keep["next_observation"])).float()}, batch_size=[kept]),
-        },
-        batch_size=[kept],
-    )
+    data, kept, tried, succeeded = episodes.tensordict(), episodes.kept, episodes.tried, episodes.succeeded
     metadata = {
         **request,
         "format": DATASET_FORMAT,
@@ -217,8 +176,70 @@ def collect(
     return target
 
 
-def _empty() -> dict[str, list[np.ndarray]]:
-    return {k: [] for k in ("observation", "action", "next_observation", "goal", "reward", "episode_seed")}
+# dataset field -> the collector batch's key (next/done and next/success decide what is kept)
+BATCH_KEYS: dict[str, Any] = {"observation": "observation", "action": "action", "next_observation": ("next", "observation"),
+                              "goal": "goal", "reward": ("next", "reward"), "episode_seed": "episode_seed"}
+_FLOAT_FIELDS = ("observation", "action", "next_observation", "goal", "reward")
+_SCALAR_FIELDS = ("reward", "episode_seed")  # [num_envs, T, 1] in the batch, [N] in the dataset
+
+
+def _fields(batch: TensorDict) -> dict[str, np.ndarray]:
+    return {k: batch[key].numpy()[..., 0] if k in _SCALAR_FIELDS else batch[key].numpy() for k, key in BATCH_KEYS.items()}
+
+
+class SuccessfulEpisodes:
+    """Rejection sampling (paper sec. 4.2) over a stream of collector batches: whole successful episodes.
+
+    Each batch holds [num_envs, T] steps; an episode may span batches, so each env's unfinished
+    episode is held until its done step, then kept if it succeeded and dropped otherwise. The last
+    kept episode is cut so that exactly `num_transitions` are kept. Episodes are numbered in the order
+    they were kept (the dataset's ``episode`` field)."""
+
+    def __init__(self, num_envs: int, num_transitions: int) -> None:
+        self.num_transitions = num_transitions
+        self.kept = self.tried = self.succeeded = 0
+        self._keep: dict[str, list[np.ndarray]] = {k: [] for k in (*BATCH_KEYS, "episode")}
+        self._open: list[dict[str, list[np.ndarray]]] = [self._empty() for _ in range(num_envs)]
+
+    @staticmethod
+    def _empty() -> dict[str, list[np.ndarray]]:
+        return {k: [] for k in BATCH_KEYS}
+
+    @property
+    def full(self) -> bool:
+        return self.kept >= self.num_transitions
+
+    def add(self, fields: dict[str, np.ndarray], done: np.ndarray, success: np.ndarray) -> None:
+        """One batch: `fields` maps each of `BATCH_KEYS` to [num_envs, T, ...]; `done` / `success` are [num_envs, T]."""
+        for i in range(len(self._open)):
+            t0 = 0
+            for t_end in [*np.flatnonzero(done[i]), done.shape[1] - 1]:
+                if t_end < t0:
+                    continue
+                for k, parts in self._open[i].items():  # re-read: `_finish` opens a new episode
+                    parts.append(fields[k][i, t0:t_end + 1])
+                if done[i, t_end] and not self.full:
+                    self._finish(i, bool(success[i, t_end]))
+                t0 = t_end + 1
+
+    def _finish(self, i: int, succeeded: bool) -> None:
+        self.tried += 1
+        if succeeded:
+            self.succeeded += 1
+            episode = {k: np.concatenate(v) for k, v in self._open[i].items()}
+            n = min(len(episode["action"]), self.num_transitions - self.kept)
+            for k, v in episode.items():
+                self._keep[k].append(v[:n])
+            self._keep["episode"].append(np.full(n, self.succeeded - 1, dtype=np.int64))
+            self.kept += n
+        self._open[i] = self._empty()
+
+    def tensordict(self) -> TensorDict:
+        """The kept transitions in the dataset's layout (floats as float32, ``next/observation`` nested)."""
+        cat = {k: torch.from_numpy(np.concatenate(v)) for k, v in self._keep.items()}
+        cat = {k: v.float() if k in _FLOAT_FIELDS else v for k, v in cat.items()}
+        nxt = TensorDict({"observation": cat.pop("next_observation")}, batch_size=[self.kept])
+        return TensorDict({**cat, "next": nxt}, batch_size=[self.kept])
 
 
 from torchrl.collectors import Collector  # noqa: E402  (kept last: torchrl import is slow, only collection needs it)
