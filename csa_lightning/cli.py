@@ -263,6 +263,9 @@ SUBCOMMANDS = {
 
 def run_subcommand(command: str, args: Sequence[str]) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(name)s] %(message)s")
+    # Lightning prints its own records through the handler of its top logger ("INFO: ..."); passed on to
+    # ours as well they would show twice
+    logging.getLogger("lightning").propagate = False
     if command not in SUBCOMMANDS:  # pragma: no cover
         raise SystemExit(f"unknown subcommand {command}")
     with user_errors():

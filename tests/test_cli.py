@@ -143,6 +143,7 @@ def test_fit_stages_runs_only_the_named_stages(smoke, tmp_path):
                "--stages", "forward", "--force", "forward", "--skip_evaluate")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "stage forward: training" in proc.stdout and "stage teacher" not in proc.stdout and "stage student" not in proc.stdout
+    assert (proc.stdout + proc.stderr).count("Seed set to") == 1, "each Lightning log line should show once"
     assert forward.stat().st_mtime_ns != old
     assert {p: p.stat().st_mtime_ns for p in before} == before
     proc = cli("fit", "--config", "conf/smoke/lander.yaml", "--run_dir", str(run_dir), "--stages", "forwrd")
