@@ -165,6 +165,19 @@ def _csv(value: str | None, cast=str) -> list | None:
     return [cast(v) for v in value.split(",") if v] if value else None
 
 
+def _copilot_alphas(values: list[str] | None) -> dict[str, list[float]] | None:
+    """["csa-adaptive=1.0", "csa=0.1,0.2"] -> {"csa-adaptive": [1.0], "csa": [0.1, 0.2]}."""
+    if not values:
+        return None
+    out = {}
+    for value in values:
+        name, sep, alphas = value.partition("=")
+        if not sep or not name or not alphas:
+            raise SystemExit(f"--copilot_alphas takes COPILOT=A[,B...], e.g. csa-adaptive=1.0; got {value!r}")
+        out[name] = _csv(alphas, _float)
+    return out
+
+
 def _evaluate(args: Sequence[str]) -> None:
     from csa_lightning.pipeline import Pipeline
 
@@ -172,6 +185,9 @@ def _evaluate(args: Sequence[str]) -> None:
     p.add_argument("--copilots", default=None, help="comma-separated: none,csa,csa-dagger,csa-adaptive,csa-dagger-adaptive,edm-teacher,edm-teacher-dagger,ddpm")
     p.add_argument("--pilots", default=None, help="comma-separated pilot names (eps from the config)")
     p.add_argument("--alphas", default=None, help="comma-separated alphas")
+    p.add_argument("--copilot_alphas", action="append", default=None, metavar="COPILOT=A,B",
+                   help="a copilot's own alphas instead of --alphas (repeatable), e.g. csa-adaptive=1.0 "
+                        "(the default for the adaptive copilots: their rule alone)")
     p.add_argument("--seeds", type=int, default=None, help="number of reported seeds (the paper: 10)")
     p.add_argument("--selection_seeds", type=int, default=None, help="number of alpha-selection seeds (default 2)")
     p.add_argument("--episodes_per_seed", type=int, default=None, help="episodes per seed (the paper: 30)")
@@ -194,6 +210,7 @@ def _evaluate(args: Sequence[str]) -> None:
         "copilots": _csv(ns.copilots),
         "pilot_names": _csv(ns.pilots),
         "alphas": _csv(ns.alphas, _float),
+        "copilot_alphas": _copilot_alphas(ns.copilot_alphas),
         "seeds": ns.seeds,
         "selection_seeds": ns.selection_seeds,
         "episodes_per_seed": ns.episodes_per_seed,

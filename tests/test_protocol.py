@@ -137,6 +137,30 @@ def test_table_mode_reports_one_alpha_per_cell_the_one_selection_chose(tmp_path,
         assert sum(r["copilot"] == "none" for r in rows if r["pilot"] == pilot) == 1
 
 
+def test_a_copilot_with_its_own_one_alpha_skips_selection_and_is_reported_at_it(tmp_path, copilots):
+    """copilot_alphas: ddpm keeps the plan's grid (selected on the selection seeds), the teacher is
+    given one alpha: it runs no selection episode and is reported at that alpha."""
+    rows = evaluate(plan(tmp_path, copilot_alphas={"edm-teacher": [0.4]}), copilots, progress=False)
+    report = json.loads((tmp_path / "results.json").read_text())
+    assert report["copilot_alphas"] == {"ddpm": ALPHAS, "edm-teacher": [0.4]}
+    assert {r["copilot"] for r in report["selection_rows"]} == {"none", "ddpm"}
+    for pilot in PILOTS:
+        teacher = [r for r in rows if r["pilot"] == pilot and r["copilot"] == "edm-teacher"]
+        assert [r["alpha"] for r in teacher] == [0.4] and report["best_alpha"][pilot]["edm-teacher"] == 0.4
+        assert report["best_alpha"][pilot]["ddpm"] in ALPHAS
+    with pytest.raises(ValueError, match="csa-adaptive"):  # a copilot that is not evaluated: a clear error
+        evaluate(plan(tmp_path, copilot_alphas={"csa-adaptive": [1.0]}), copilots, progress=False)
+
+
+def test_the_adaptive_copilots_get_their_rule_alone_by_default():
+    from csa_lightning.copilots import CSA, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, OWN_ALPHAS
+
+    p = plan("/tmp/unused", copilots=("none", CSA, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE))
+    assert p.alphas_for(CSA) == tuple(ALPHAS) and p.alphas_for("none") == (0.0,)
+    assert p.alphas_for(CSA_ADAPTIVE) == p.alphas_for(CSA_DAGGER_ADAPTIVE) == (1.0,) == OWN_ALPHAS[CSA_ADAPTIVE]
+    assert plan("/tmp/unused", copilots=(CSA_ADAPTIVE,), copilot_alphas={CSA_ADAPTIVE: [0.3, 0.2]}).alphas_for(CSA_ADAPTIVE) == (0.2, 0.3)
+
+
 def test_parallel_workers_give_the_serial_results(tmp_path, checkpoints):
     """Two worker processes rebuild the copilots from the plan's checkpoints: same results.json."""
     kwargs = dict(copilots=("none", "ddpm", "edm-teacher"), checkpoints=checkpoints, teacher_steps=4)
@@ -204,3 +228,16 @@ def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, m
     save_random_checkpoint(EDMTeacher(8, 2, hidden_dim=32, num_layers=2), tmp_path / "teacher.ckpt")
     evaluate(plan(out, copilots=("none", "edm-teacher"), **kw), progress=False)
     assert ran and set(ran) == {"TeacherCopilot"}
+
+
+def test_config_copilot_alphas_follow_the_evaluated_copilots():
+    from csa_lightning.evaluation.plan import plan_from_settings
+
+    settings = {"out_dir": "/tmp/unused", "copilots": ["none", "csa-joint"], "alphas": [0.2, 0.3],
+                "copilot_alphas": {"csa-joint": [0.1], "csa-adaptive": [1.0]}}  # an alias, and a copilot left out
+    p = plan_from_settings(TASK, 0, {}, settings)
+    assert p.copilot_alphas == {"csa-dagger": (0.1,)} and p.alphas_for("csa-dagger") == (0.1,)
+    with pytest.raises(SystemExit, match="csa-adaptve"):
+        plan_from_settings(TASK, 0, {}, {**settings, "copilot_alphas": {"csa-adaptve": [1.0]}})
+    with pytest.raises(SystemExit, match="copilot_alphas"):
+        plan_from_settings(TASK, 0, {}, {**settings, "copilot_alphas": {"csa-joint": 0.1}})

@@ -25,6 +25,10 @@ CSA_DAGGER_ADAPTIVE = "csa-dagger-adaptive"
 
 COPILOT_NAMES: tuple[str, ...] = (NONE, CSA, CSA_DAGGER, EDM_TEACHER, EDM_TEACHER_DAGGER, DDPM, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE)
 COPILOT_ALIASES: dict[str, str] = {"csa-joint": CSA_DAGGER, "edm-teacher-joint": EDM_TEACHER_DAGGER}  # 0.1 names
+# Copilots that choose alpha themselves, where the alpha of `act` only caps theirs: an evaluation gives
+# them this grid rather than the task's, so the cap is not swept per task and pilot (1.0: the rule alone;
+# their constants are fixed once per method, copilots/adaptive.py). `evaluate.copilot_alphas` overrides it.
+OWN_ALPHAS: dict[str, tuple[float, ...]] = {CSA_ADAPTIVE: (1.0,), CSA_DAGGER_ADAPTIVE: (1.0,)}
 
 
 def canonical_copilot_name(name: str) -> str:
@@ -60,6 +64,7 @@ __all__ = [
     "AdaptiveCSACopilot",
     "COPILOT_ALIASES",
     "COPILOT_NAMES",
+    "OWN_ALPHAS",
     "CSACopilot",
     "Copilot",
     "DDPMCopilot",

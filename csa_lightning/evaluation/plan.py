@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping, Sequence
 
+from csa_lightning.copilots import OWN_ALPHAS
 from csa_lightning.evaluation.copilots import canonical_names
 from csa_lightning.seeds import BLOCK, MAX_BLOCKS
 from csa_lightning.tasks import Task
@@ -23,7 +24,8 @@ from csa_lightning.validation import check_alpha
 PAPER_SEEDS, PAPER_EPISODES, SELECTION_SEEDS = 10, 30, 2
 NONE = "none"
 PLAN_KEYS = {"pilots", "pilot_names", "copilots", "alphas", "seeds", "episodes_per_seed", "selection_seeds",
-             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep", "pilot_kwargs", "resume"}
+             "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep", "pilot_kwargs", "resume",
+             "copilot_alphas"}
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,8 @@ class EvaluationPlan:
     pilot_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     copilots: Sequence[str] = ("none", "csa", "csa-dagger")
     alphas: Sequence[float] = ()  # default task.alphas
+    # copilot -> its own alpha grid instead of `alphas` (default: copilots.OWN_ALPHAS, e.g. csa-adaptive at 1.0)
+    copilot_alphas: Mapping[str, Sequence[float]] = field(default_factory=dict)
     seeds: Sequence[int] = tuple(range(PAPER_SEEDS))
     selection_seeds: Sequence[int] = tuple(range(SELECTION_SEEDS))
     episodes_per_seed: int = PAPER_EPISODES
@@ -56,10 +60,20 @@ class EvaluationPlan:
         object.__setattr__(self, "pilot_kwargs", _pilot_kwargs(self.pilot_kwargs))
         object.__setattr__(self, "alphas", tuple(sorted({_alpha(a) for a in (self.alphas or self.task.alphas)})))
         object.__setattr__(self, "copilots", tuple(self.copilots))
+        object.__setattr__(self, "copilot_alphas", _copilot_alphas(self.copilot_alphas))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         object.__setattr__(self, "selection_seeds", tuple(int(s) for s in self.selection_seeds))
         object.__setattr__(self, "checkpoints", {str(k): str(v) for k, v in dict(self.checkpoints).items()})
         validate(self)
+
+    def alphas_for(self, copilot: str) -> tuple[float, ...]:
+        """The alphas `copilot` is evaluated at: 0 for the bare surrogate; `copilot_alphas`, then the
+        copilot's own grid (`copilots.OWN_ALPHAS`), then the plan's `alphas`."""
+        if copilot == NONE:
+            return (0.0,)
+        if copilot in self.copilot_alphas:
+            return tuple(self.copilot_alphas[copilot])
+        return OWN_ALPHAS.get(copilot, tuple(self.alphas))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -73,6 +87,20 @@ def _alpha(a: Any) -> float:
         return check_alpha(a)
     except (TypeError, ValueError) as err:
         raise type(err)(f"alphas: {err}") from None
+
+
+def _copilot_alphas(value: Any) -> dict[str, tuple[float, ...]]:
+    """copilot name -> a sorted tuple of its alphas (each through `_alpha`)."""
+    if not isinstance(value, Mapping):
+        raise ValueError(f"copilot_alphas must map copilot names to lists of alphas, e.g. {{csa-adaptive: [1.0]}}, got {value!r}")
+    return {str(name): tuple(sorted({_alpha(a) for a in _sequence(f"copilot_alphas.{name}", v)})) for name, v in value.items()}
+
+
+def _canonical_keys(what: str, value: Any) -> Any:
+    """A config's copilot_alphas with the copilots' canonical names (deprecated aliases mapped)."""
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{what} must map copilot names to lists of alphas, e.g. {{csa-adaptive: [1.0]}}, got {value!r}")
+    return dict(zip(canonical_names(tuple(value)), value.values()))
 
 
 def _sequence(what: str, value: Any) -> Sequence[Any]:
@@ -118,8 +146,9 @@ def validate(plan: EvaluationPlan) -> None:
     for a in plan.alphas:
         if not 0.0 <= a <= 1.0:
             raise ValueError(f"alphas must lie in [0, 1], got {a}")
-    if any(c != NONE for c in plan.copilots) and not plan.alphas:
-        raise ValueError("the evaluation needs at least one alpha for the copilots")
+    for c in plan.copilots:
+        if not plan.alphas_for(c):
+            raise ValueError(f"the evaluation needs at least one alpha for copilot {c!r}: set alphas (or copilot_alphas.{c})")
     if isinstance(plan.workers, bool) or not isinstance(plan.workers, int) or plan.workers < 1:
         raise ValueError(f"workers must be a positive integer, got {plan.workers!r}")
 
@@ -144,6 +173,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
     for key, cast in (("episodes_per_seed", int), ("teacher_steps", int), ("workers", int), ("device", str), ("full_sweep", bool), ("resume", bool)):
         if settings.get(key) is not None:
             kwargs[key] = cast(settings[key])
+    copilots = canonical_names(tuple(settings.get("copilots") or ("none", "csa", "csa-dagger")))
     try:
         for key in ("seeds", "selection_seeds"):
             if settings.get(key) is not None:
@@ -154,8 +184,10 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
             pipeline_seed=int(pipeline_seed),
             pilots=pilots,
             pilot_kwargs=pilot_kwargs,
-            copilots=canonical_names(tuple(settings.get("copilots") or ("none", "csa", "csa-dagger"))),
+            copilots=copilots,
             alphas=tuple(_alpha(a) for a in _sequence(f"{where}.alphas", settings.get("alphas") or ())),
+            copilot_alphas={c: a for c, a in _canonical_keys(f"{where}.copilot_alphas", settings.get("copilot_alphas") or {}).items()
+                            if c in copilots},  # the alphas of copilots left out (--copilots) go with them
             checkpoints=dict(checkpoints),
             **kwargs,
         )

@@ -162,13 +162,28 @@ def _units(plan: EvaluationPlan, split: str, seeds: Sequence[int], cells: Sequen
 
 
 def sweep_cells(plan: EvaluationPlan, names: Sequence[str]) -> list[tuple[str, str, float]]:
-    """Every (pilot, copilot, alpha); the bare surrogate once, at alpha 0."""
-    return [(p, c, a) for p in plan.pilots for c in names for a in ([0.0] if c == NONE else plan.alphas)]
+    """Every (pilot, copilot, alpha) of each copilot's grid (`plan.alphas_for`); the bare surrogate once, at alpha 0."""
+    return [(p, c, a) for p in plan.pilots for c in names for a in plan.alphas_for(c)]
+
+
+def swept(plan: EvaluationPlan, names: Sequence[str]) -> list[str]:
+    """The copilots with an alpha to choose (more than one on their grid)."""
+    return [c for c in names if len(plan.alphas_for(c)) > 1]
 
 
 def table_cells(plan: EvaluationPlan, names: Sequence[str], best: Mapping[str, Mapping[str, float]]) -> list[tuple[str, str, float]]:
     """The bare surrogate and each copilot at its selected alpha only (Table 1)."""
     return [(p, c, 0.0 if c == NONE else best[p][c]) for p in plan.pilots for c in names]
+
+
+def with_fixed_alphas(plan: EvaluationPlan, names: Sequence[str], best: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, float]]:
+    """`best` plus each copilot whose grid holds one alpha, at that alpha (nothing to select)."""
+    out = {p: dict(best.get(p, {})) for p in plan.pilots}
+    for c in names:
+        if c != NONE and len(plan.alphas_for(c)) == 1:
+            for p in plan.pilots:
+                out[p][c] = plan.alphas_for(c)[0]
+    return out
 
 
 def _rows(plan: EvaluationPlan, copilots: Mapping[str, Copilot], units: Sequence[Unit], results: Sequence[RolloutResult], seeds: Sequence[int]) -> list[dict]:
@@ -215,8 +230,11 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
     in_main = {NONE: NoCopilot(spec.state_dim, spec.action_dim), **in_main}
     check_dims(in_main, spec)
     names = [NONE, *[c for c in (plan.copilots if copilots is None else in_main) if c != NONE]]
-    select = bool(plan.selection_seeds) and len(plan.alphas) > 1 and len(names) > 1
-    selection_units = _units(plan, "selection", plan.selection_seeds, sweep_cells(plan, names)) if select else []
+    stray = sorted(set(plan.copilot_alphas) - set(names))
+    if stray:
+        raise ValueError(f"copilot_alphas names copilot(s) {stray} that are not evaluated ({names}): add them to the copilots or drop their alphas")
+    select = bool(plan.selection_seeds) and bool(swept(plan, names))
+    selection_units = _units(plan, "selection", plan.selection_seeds, sweep_cells(plan, [NONE, *swept(plan, names)])) if select else []
     sweep_report = plan.full_sweep or not select
     report_cells = len(sweep_cells(plan, names)) if sweep_report else len(names) * len(plan.pilots)
     store = UnitStore(plan) if plan.resume and copilots is None else None
@@ -228,7 +246,7 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
             selection_results = run_units(plan, selection_units, local, pool, bar, store) if select else []
             selection_rows = _rows(plan, in_main, selection_units, selection_results, plan.selection_seeds) if select else []
             if select:
-                best = select_best_alpha(selection_rows)
+                best = with_fixed_alphas(plan, names, select_best_alpha(selection_rows))
                 cells = sweep_cells(plan, names) if plan.full_sweep else table_cells(plan, names, best)
             else:
                 cells = sweep_cells(plan, names)
@@ -264,12 +282,14 @@ def _cost(results: Sequence[RolloutResult]) -> dict[str, Any]:
             "note": "sums over the work units, each in its own process; cpu_seconds / N ~ wall time with N workers on N idle cores"}
 
 
-def _alpha_selection(plan: EvaluationPlan, select: bool) -> str:
+def _alpha_selection(plan: EvaluationPlan, names: Sequence[str], select: bool) -> str:
+    fixed = [c for c in names if c != NONE and len(plan.alphas_for(c)) == 1]
+    note = f"; one alpha, nothing to select: {', '.join(fixed)}" if fixed else ""
     if select:
-        return "selection_seeds (the 'selection' seed stream, disjoint from the reported 'report' stream)"
-    if len(plan.alphas) <= 1:
-        return "one alpha: nothing to select"
-    return "evaluation_seeds (no selection_seeds given: optimistic)"
+        return "selection_seeds (the 'selection' seed stream, disjoint from the reported 'report' stream)" + note
+    if not swept(plan, names):
+        return "one alpha per copilot: nothing to select"
+    return "evaluation_seeds (no selection_seeds given: optimistic)" + note
 
 
 def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequence[str], rows: list[dict], selection_rows: list[dict],
@@ -283,15 +303,16 @@ def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequen
         "pipeline_seed": int(plan.pipeline_seed),
         "pilots": dict(plan.pilots),
         "pilot_kwargs": dict(plan.pilot_kwargs),
-        "copilots": {name: {"class": type(copilots[name]).__name__, "extra_calls_per_act": copilots[name].extra_calls(max(plan.alphas, default=0.0))} for name in names},
+        "copilots": {name: {"class": type(copilots[name]).__name__, "extra_calls_per_act": copilots[name].extra_calls(max(plan.alphas_for(name)))} for name in names},
         "alphas": list(plan.alphas),
+        "copilot_alphas": {name: list(plan.alphas_for(name)) for name in names if name != NONE},
         "mode": "full_sweep" if plan.full_sweep or not select else "table",
         "episodes_per_seed": int(plan.episodes_per_seed),
         "evaluation_seeds": list(plan.seeds),
         "selection_seeds": list(plan.selection_seeds) if select else [],
         "episode_seeds": "seed j of a split is block j of its stream: csa_lightning.seeds.block_seeds(split, pipeline_seed, j, episodes_per_seed)",
         "seed_streams": streams,
-        "alpha_selection": _alpha_selection(plan, select),
+        "alpha_selection": _alpha_selection(plan, names, select),
         "best_alpha": best,
         "std": "population std (ddof 0) over seeds of the per-seed rate",
         "ci": "95% percentile bootstrap of the mean rate, episodes resampled within seeds (csa_lightning.evaluation.stats)",
