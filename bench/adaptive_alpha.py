@@ -1,11 +1,12 @@
-"""Adaptive CSA on the lander: the alpha it picks over time, its cost per act, and where PROBE_ALPHA came from.
+"""Adaptive CSA: the alpha it picks over time, its cost per act, and where PROBE_ALPHA came from (lander).
 
     .venv/bin/python bench/adaptive_alpha.py --student runs/lander/student/checkpoints/best.ckpt
+    .venv/bin/python bench/adaptive_alpha.py --config conf/peg.yaml --student runs/peg/student/checkpoints/best.ckpt
     .venv/bin/python bench/adaptive_alpha.py --student ... --probe-check      # the probe-level diagnostic
     .venv/bin/python bench/adaptive_alpha.py --student ... --gain-check 0.25,0.5,1   # where GAIN came from
 
-Default: rolls `--episodes` episodes per surrogate pilot (the lander's eps, episode seeds = the first
-ones of reported seed 0, csa_lightning.seeds) with `csa-adaptive` at alpha (its cap) 1 and plots, per
+Default: rolls `--episodes` episodes per surrogate pilot (the task of `--config`, default the lander
+with the paper's eps; episode seeds = the first ones of reported seed 0, csa_lightning.seeds) with `csa-adaptive` at alpha (its cap) 1 and plots, per
 pilot, the alpha chosen at each step and, for the first episode, the estimated noise level sigma_hat
 against the true one ||a_u - a_expert||_2 / sqrt(A) (normalised units) -> `--out` (PNG) + a JSON summary.
 Then one `act` at batch 1 (numpy in, as in a rollout) on states from those episodes: fixed CSA at
@@ -80,7 +81,7 @@ def trace(copilot: AdaptiveCSACopilot, task: Task, pilot_name: str, eps: float, 
             "crash": info["crash"].astype(bool).tolist(), "states": states}
 
 
-def plot(traces: dict, path: str) -> None:
+def plot(traces: dict, path: str, env: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,7 +91,7 @@ def plot(traces: dict, path: str) -> None:
     for k, (name, tr) in enumerate(traces.items()):
         ax = axes[0, k]
         for i, a in enumerate(tr["alpha"]):
-            outcome = "landed" if tr["success"][i] else ("crash" if tr["crash"][i] else "timeout")
+            outcome = "success" if tr["success"][i] else ("crash" if tr["crash"][i] else "timeout")
             ax.plot(a, lw=0.8, label=f"ep {i} ({outcome})")
         ax.set_title(f"{name} (eps {tr['eps']:g})")
         ax.set_ylim(-0.02, 1.02)
@@ -102,7 +103,7 @@ def plot(traces: dict, path: str) -> None:
         ax.set_xlabel("step (episode 0)")
         ax.set_ylabel("noise level (normalised)")
         ax.legend(fontsize=7, loc="upper right")
-    fig.suptitle("csa-adaptive on the lander: alpha per step (cap 1), and the noise estimate behind it")
+    fig.suptitle(f"csa-adaptive on {env}: alpha per step (cap 1), and the noise estimate behind it")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -128,7 +129,7 @@ def probe_check(csa: CSACopilot, task: Task, episodes: int, steps: int) -> dict:
     spec = task.spec
     n = csa.normalizer
     out: dict = {}
-    for name, eps in PAPER_EPS["lander"].items():
+    for name, eps in task.eps.items():
         env = task.make_env(episodes)
         pilot = make_pilot(name, task.make_expert(), eps, spec.action_low, spec.action_high)
         obs = env.reset(block_seeds("selection", 0, 0, episodes))
@@ -179,6 +180,7 @@ def gain_check(student: str, gains: list[float]) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--student", required=True)
+    p.add_argument("--config", default=None, help="a pipeline config: its task and calibrated eps (default: the lander, the paper's eps)")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--repeats", type=int, default=2000)
     p.add_argument("--out", default="/tmp/adaptive_alpha.png")
@@ -186,7 +188,11 @@ def main() -> None:
     p.add_argument("--gain-check", default=None, help="comma-separated gains to compare on the selection seeds")
     args = p.parse_args()
     torch.set_num_threads(1)
-    task = Task("lander", {}, "heuristic")
+    task = Task("lander", {}, "heuristic", eps=PAPER_EPS["lander"])
+    if args.config:
+        from csa_lightning.pipeline import Pipeline
+
+        task = Pipeline(args.config).task
     if args.gain_check:
         gain_check(args.student, [float(g) for g in args.gain_check.split(",")])
         return
@@ -195,12 +201,14 @@ def main() -> None:
         return
     adaptive = AdaptiveCSACopilot.from_checkpoint(args.student)
     traces = {}
-    for name, eps in PAPER_EPS["lander"].items():
+    for name, eps in task.eps.items():
         traces[name] = {"eps": eps, **trace(adaptive, task, name, eps, args.episodes)}
-    plot(traces, args.out)
+    plot(traces, args.out, task.env)
     states = [st for tr in traces.values() for st in tr.pop("states")]
     summary = {
         "student": args.student,
+        "env": task.env,
+        "eps": dict(task.eps),
         "plot": args.out,
         "alpha_mean_per_pilot": {k: float(np.mean([x for ep in tr["alpha"] for x in ep])) for k, tr in traces.items()},
         "alpha_quantiles_per_pilot": {k: np.quantile([x for ep in tr["alpha"] for x in ep], [0.1, 0.5, 0.9]).round(3).tolist() for k, tr in traces.items()},
