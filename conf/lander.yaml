@@ -22,7 +22,7 @@ stages:
     reuse: false
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
-  copilots: [none, csa, csa-dagger]   # + csa-adaptive / csa-dagger-adaptive (alpha per step; evaluate them with --alphas 1.0)
+  copilots: [none, csa, csa-dagger]   # + csa-adaptive / csa-dagger-adaptive (alpha per step; run at 1.0, their rule alone: copilots.OWN_ALPHAS)
   alphas: [0.2, 0.3, 0.4, 0.5]   # the lander's sweet spot is ~0.2-0.35 (sigma 0.1-0.6); widen with --alphas
   seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
   episodes_per_seed: 30
