@@ -31,8 +31,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from csa_lightning.copilots.base import Copilot  # noqa: E402
-from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
-from csa_lightning.copilots.ddpm import DDPMCopilot  # noqa: E402
+from csa_lightning.evaluation.copilots import CHECKPOINTS_READ, build_copilots  # noqa: E402
 from csa_lightning.envs.maniskill_privileged import PRIV_GOAL, PRIV_GRASPED, PRIV_OBJ  # noqa: E402
 from csa_lightning.pilots import make_pilot  # noqa: E402
 from csa_lightning.pipeline import Pipeline  # noqa: E402
@@ -94,8 +93,8 @@ def main() -> None:
     task = Pipeline(a.config).task
     if a.pilot not in task.eps:
         raise SystemExit(f"{a.config} has no eps for pilot {a.pilot!r}; its pilots: {sorted(task.eps)}")
-    copilot = (DDPMCopilot.from_checkpoint(a.checkpoint, seed=0) if a.copilot == "ddpm"
-               else CSACopilot.from_checkpoint(a.checkpoint, dagger=a.copilot == "csa-dagger"))
+    (stage,) = CHECKPOINTS_READ[a.copilot]  # each of the choices is built from one checkpoint
+    copilot = build_copilots((a.copilot,), {stage: a.checkpoint}, task.spec)[a.copilot]
     out = {"env": task.env, "pilot": a.pilot, "eps": task.eps[a.pilot], "copilot": a.copilot, "checkpoint": a.checkpoint, "episodes": a.episodes,
            "by_alpha": {str(alpha): episodes(task, a.pilot, copilot, alpha, a.episodes, a.late_step) for alpha in map(float, a.alphas.split(","))}}
     print(json.dumps(out, indent=1))

@@ -96,11 +96,12 @@ def _copilot_alphas(value: Any) -> dict[str, tuple[float, ...]]:
     return {str(name): tuple(sorted({_alpha(a) for a in _sequence(f"copilot_alphas.{name}", v)})) for name, v in value.items()}
 
 
-def _canonical_keys(what: str, value: Any) -> Any:
-    """A config's copilot_alphas with the copilots' canonical names (deprecated aliases mapped)."""
+def _evaluated_alphas(value: Any, copilots: Sequence[str]) -> Any:
+    """A config's copilot_alphas under the copilots' canonical names (deprecated aliases mapped), without
+    the copilots left out (`--copilots`); anything but a mapping goes on to `_copilot_alphas`, which rejects it."""
     if not isinstance(value, Mapping):
-        raise ValueError(f"{what} must map copilot names to lists of alphas, e.g. {{csa-adaptive: [1.0]}}, got {value!r}")
-    return dict(zip(canonical_names(tuple(value)), value.values()))
+        return value
+    return {c: a for c, a in zip(canonical_names(tuple(value)), value.values()) if c in copilots}
 
 
 def _sequence(what: str, value: Any) -> Sequence[Any]:
@@ -186,8 +187,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
             pilot_kwargs=pilot_kwargs,
             copilots=copilots,
             alphas=tuple(_alpha(a) for a in _sequence(f"{where}.alphas", settings.get("alphas") or ())),
-            copilot_alphas={c: a for c, a in _canonical_keys(f"{where}.copilot_alphas", settings.get("copilot_alphas") or {}).items()
-                            if c in copilots},  # the alphas of copilots left out (--copilots) go with them
+            copilot_alphas=_evaluated_alphas(settings.get("copilot_alphas") or {}, copilots),
             checkpoints=dict(checkpoints),
             **kwargs,
         )

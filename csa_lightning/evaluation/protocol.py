@@ -171,6 +171,11 @@ def swept(plan: EvaluationPlan, names: Sequence[str]) -> list[str]:
     return [c for c in names if len(plan.alphas_for(c)) > 1]
 
 
+def single_alpha(plan: EvaluationPlan, names: Sequence[str]) -> list[str]:
+    """The copilots (not the bare surrogate) whose grid holds one alpha: nothing to select."""
+    return [c for c in names if c != NONE and len(plan.alphas_for(c)) == 1]
+
+
 def table_cells(plan: EvaluationPlan, names: Sequence[str], best: Mapping[str, Mapping[str, float]]) -> list[tuple[str, str, float]]:
     """The bare surrogate and each copilot at its selected alpha only (Table 1)."""
     return [(p, c, 0.0 if c == NONE else best[p][c]) for p in plan.pilots for c in names]
@@ -178,12 +183,7 @@ def table_cells(plan: EvaluationPlan, names: Sequence[str], best: Mapping[str, M
 
 def with_fixed_alphas(plan: EvaluationPlan, names: Sequence[str], best: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, float]]:
     """`best` plus each copilot whose grid holds one alpha, at that alpha (nothing to select)."""
-    out = {p: dict(best.get(p, {})) for p in plan.pilots}
-    for c in names:
-        if c != NONE and len(plan.alphas_for(c)) == 1:
-            for p in plan.pilots:
-                out[p][c] = plan.alphas_for(c)[0]
-    return out
+    return {p: {**best.get(p, {}), **{c: plan.alphas_for(c)[0] for c in single_alpha(plan, names)}} for p in plan.pilots}
 
 
 def _rows(plan: EvaluationPlan, copilots: Mapping[str, Copilot], units: Sequence[Unit], results: Sequence[RolloutResult], seeds: Sequence[int]) -> list[dict]:
@@ -283,7 +283,7 @@ def _cost(results: Sequence[RolloutResult]) -> dict[str, Any]:
 
 
 def _alpha_selection(plan: EvaluationPlan, names: Sequence[str], select: bool) -> str:
-    fixed = [c for c in names if c != NONE and len(plan.alphas_for(c)) == 1]
+    fixed = single_alpha(plan, names)
     note = f"; one alpha, nothing to select: {', '.join(fixed)}" if fixed else ""
     if select:
         return "selection_seeds (the 'selection' seed stream, disjoint from the reported 'report' stream)" + note
