@@ -26,11 +26,16 @@ machine state:
     for g in 0 64; do
         CSA_NUM_THREADS=1 .venv/bin/python bench/maniskill_episode_cost.py --task charger --gc-every-rebuilds $g
     done
+
+``--no-speedups`` runs ManiSkill as shipped, without the env's two bit-identical speed-ups
+(`csa_lightning.envs.maniskill_speed`: a cheaper quaternion product, inference mode). The timers
+add a little overhead of their own, the same with or without.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import gc
 import json
@@ -46,6 +51,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
+from csa_lightning.envs import maniskill_speed  # noqa: E402
 from csa_lightning.envs.maniskill import ManiSkillBatchedEnv  # noqa: E402
 from csa_lightning.evaluation.rollout import rollout  # noqa: E402
 from csa_lightning.experts.maniskill_scripted import make_maniskill_scripted_expert  # noqa: E402
@@ -88,6 +94,15 @@ def instrument() -> None:
 
 
 def run(
+    task: str, episodes: int, num_envs: int, pilot_name: str, eps: float | None, seed0: int, gc_every_rebuilds: int,
+    speedups: bool = True,
+) -> dict:
+    with contextlib.nullcontext() if speedups else maniskill_speed.disabled():
+        report = _run(task, episodes, num_envs, pilot_name, eps, seed0, gc_every_rebuilds)
+    return {"speedups": speedups, **report}
+
+
+def _run(
     task: str, episodes: int, num_envs: int, pilot_name: str, eps: float | None, seed0: int, gc_every_rebuilds: int
 ) -> dict:
     torch.set_num_threads(1)
@@ -161,9 +176,11 @@ def main() -> None:
     p.add_argument("--eps", type=float, default=None, help="pilot flaw (default: DEFAULT_EPS[task][pilot])")
     p.add_argument("--seed0", type=int, default=0)
     p.add_argument("--gc-every-rebuilds", type=int, default=64, help="0: ManiSkill's full gc in every rebuild")
+    p.add_argument("--no-speedups", action="store_true", help="ManiSkill as shipped (see the docstring)")
     a = p.parse_args()
     eps = 0.0 if a.pilot == "expert" and a.eps is None else a.eps
-    print(json.dumps(run(a.task, a.episodes, a.num_envs, a.pilot, eps, a.seed0, a.gc_every_rebuilds), indent=2))
+    report = run(a.task, a.episodes, a.num_envs, a.pilot, eps, a.seed0, a.gc_every_rebuilds, speedups=not a.no_speedups)
+    print(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

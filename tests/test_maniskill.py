@@ -291,3 +291,55 @@ def test_a_seed_fixes_the_episode_whatever_ran_before():
     first, second = trajectory(), trajectory()
     env.close()
     np.testing.assert_array_equal(first, second)
+
+
+def _bits(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous().view(torch.int64 if x.dtype == torch.float64 else torch.int32)
+
+
+def test_the_fast_quaternion_product_is_bit_identical_to_maniskills():
+    """Same rounding, signed zeros and broadcasting as ManiSkill's own (which it replaces)."""
+    from csa_lightning.envs import maniskill_speed
+
+    with maniskill_speed.disabled():
+        from mani_skill.utils.geometry import rotation_conversions
+
+        original = rotation_conversions.quaternion_raw_multiply
+    assert original is not maniskill_speed.quaternion_raw_multiply
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(512, 4, generator=g) * torch.logspace(-6, 3, 512).unsqueeze(1)
+    q[::7] = torch.nn.functional.normalize(q[::7], dim=1)
+    q[::11, 1:] = 0.0
+    q[::13, 0] = -0.0
+    shapes = [((512, 4), (512, 4)), ((1, 4), (512, 4)), ((4,), (512, 4)), ((512, 1, 4), (1, 3, 4))]
+    for sa, sb in shapes:
+        a = q[: int(np.prod(sa[:-1]))].reshape(sa)
+        b = q.flip(0)[: int(np.prod(sb[:-1]))].reshape(sb)
+        for da, db in [(torch.float32, torch.float32), (torch.float64, torch.float64), (torch.float32, torch.float64)]:
+            want, got = original(a.to(da), b.to(db)), maniskill_speed.quaternion_raw_multiply(a.to(da), b.to(db))
+            assert got.shape == want.shape and got.dtype == want.dtype
+            assert torch.equal(_bits(got), _bits(want)), (sa, sb, da, db)
+
+
+@pytest.mark.parametrize("task", ["peg", "charger"])
+def test_the_speedups_leave_trajectories_bit_identical(task):
+    """The env with its speed-ups (the default) steps exactly as ManiSkill as shipped."""
+    from csa_lightning.envs import maniskill_speed
+    from csa_lightning.pilots import make_pilot
+
+    def trajectory():
+        env = ManiSkillBatchedEnv(task, 2, max_episode_steps=40)
+        pilot = make_pilot("noisy", make_maniskill_scripted_expert(task), 0.1, (-1.0,) * 7, (1.0,) * 7)
+        obs, out = env.reset([5, 6]), []
+        pilot.reset(2, 0)
+        for _ in range(40):
+            obs, _, _, _ = env.step(pilot.act(obs))
+            out.append(np.concatenate([obs["observation"], obs["privileged"]], axis=1))
+        env.close()
+        return np.stack(out)
+
+    with maniskill_speed.disabled():
+        shipped = trajectory()
+    fast = trajectory()
+    assert np.abs(np.diff(shipped, axis=0)).sum() > 0  # the robot moved
+    np.testing.assert_array_equal(fast.view(np.int32), shipped.view(np.int32))

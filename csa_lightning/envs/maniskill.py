@@ -60,18 +60,24 @@ Backends:
 On a machine without a Vulkan render device, `ensure_render_fallback()` is applied before the
 envs are built (see `csa_lightning.envs.headless`); ``render_backend="none"`` is used whenever
 the fallback is active (and by default).
+
+Construction, resets and steps run with `csa_lightning.envs.maniskill_speed`'s two bit-identical
+speed-ups (a cheaper quaternion product inside ManiSkill, inference mode): the same trajectories
+as ManiSkill as shipped, about 29 % (peg) and 15 % (charger) less time per CPU episode.
 """
 
 from __future__ import annotations
 
+import functools
 import gc
 from contextlib import contextmanager, nullcontext
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 import numpy as np
 import torch
 
 from csa_lightning.envs.base import BatchedEnvBase, EnvSpec
+from csa_lightning.envs import maniskill_speed
 from csa_lightning.envs.headless import ensure_render_fallback
 from csa_lightning.envs.maniskill_privileged import (
     PRIV_GOAL,
@@ -186,6 +192,20 @@ def _to_numpy(x: Any) -> np.ndarray:
     return np.asarray(x)
 
 
+_Method = TypeVar("_Method", bound=Callable[..., Any])
+
+
+def _in_step_context(method: _Method) -> _Method:
+    """Run a method's ManiSkill calls under `maniskill_speed.step_context()` (inference mode)."""
+
+    @functools.wraps(method)
+    def wrapper(self: Any, *args: Any, **kwargs: Any) -> Any:
+        with maniskill_speed.step_context():
+            return method(self, *args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
+
+
 class _NoCollect:
     """Stands in for the `gc` module inside ManiSkill's scene teardown (`BaseEnv._clear`)."""
 
@@ -276,23 +296,28 @@ class ManiSkillBatchedEnv(BatchedEnvBase):
             max_episode_steps=self.max_episode_steps + 1,
             **make_kwargs,
         )
-        if self._gpu:
-            if device is not None and ":" not in sim_backend and ":" in str(device):
-                # e.g. device="cuda:1" -> sim_backend="physx_cuda:1"
-                kwargs["sim_backend"] = f"{sim_backend}:{str(device).split(':', 1)[1]}"
-            env = gym.make(self.env_id, num_envs=self.num_envs, **kwargs)
-            self.envs = [env]
-            self.device = env.unwrapped.device
-        else:
-            self.envs = [gym.make(self.env_id, **kwargs) for _ in range(self.num_envs)]
-            self.device = torch.device("cpu")
+        maniskill_speed.enable()
+        with maniskill_speed.step_context():
+            if self._gpu:
+                if device is not None and ":" not in sim_backend and ":" in str(device):
+                    # e.g. device="cuda:1" -> sim_backend="physx_cuda:1"
+                    kwargs["sim_backend"] = f"{sim_backend}:{str(device).split(':', 1)[1]}"
+                env = gym.make(self.env_id, num_envs=self.num_envs, **kwargs)
+                self.envs = [env]
+                self.device = env.unwrapped.device
+            else:
+                self.envs = [gym.make(self.env_id, **kwargs) for _ in range(self.num_envs)]
+                self.device = torch.device("cpu")
         self._uenvs = [e.unwrapped for e in self.envs]
         self._seeds = np.zeros(self.num_envs, dtype=np.int64)
 
     # ------------------------------------------------------------------ helpers
     @property
     def unwrapped_envs(self) -> list[Any]:
-        """The unwrapped ManiSkill env(s): one per env on CPU, a single batched one on GPU."""
+        """The unwrapped ManiSkill env(s): one per env on CPU, a single batched one on GPU.
+
+        Step them inside `maniskill_speed.step_context()`, as this class does: their tensors are
+        made under inference mode."""
         return list(self._uenvs)
 
     def set_success_tolerance(self, tolerance: float | None) -> None:
@@ -334,6 +359,7 @@ class ManiSkillBatchedEnv(BatchedEnvBase):
             self._rebuilds_since_gc = 0
 
     # ------------------------------------------------------------------ BatchedEnvBase
+    @_in_step_context
     def _reset_envs(self, env_ids: list[int], seeds: list[int]) -> None:
         self._seeds[env_ids] = seeds
         if self._gpu:
@@ -356,6 +382,7 @@ class ManiSkillBatchedEnv(BatchedEnvBase):
         if self.gc_every_rebuilds:
             self._collect_dead_scenes(rebuilds)
 
+    @_in_step_context
     def _step_envs(self, actions: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         actions = np.clip(np.nan_to_num(actions), -1.0, 1.0)
         if self._gpu:
