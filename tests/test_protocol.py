@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -197,7 +198,10 @@ def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, m
 
     def counting_rollout(env, pilot, copilot, alpha, seeds, pilot_seed):
         ran.append(type(copilot).__name__)
+        pilots_ran.append((pilot.name, pilot.eps))
         return real_rollout(env, pilot, copilot, alpha, seeds, pilot_seed)
+
+    pilots_ran: list[tuple[str, float]] = []
 
     monkeypatch.setattr(protocol, "rollout", counting_rollout)
     ckpts = {k: str(shutil.copy(v, tmp_path / f"{k}.ckpt")) for k, v in checkpoints.items()}
@@ -217,6 +221,13 @@ def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, m
     assert strip_nondeterministic(widened) == strip_nondeterministic(fresh)
     assert widened["cost"]["units"] == fresh["cost"]["units"] > 0 and fresh["cost"]["cpu_seconds"] > 0
     assert not (tmp_path / "fresh" / "units").exists()
+
+    ran.clear()  # one pilot's new eps (in the task too, as a config gives it) reruns that pilot's units only
+    pilots_ran.clear()
+    recalibrated = {**PILOTS, "noisy": 0.35}
+    task = Task(TASK.env, TASK.env_kwargs, TASK.expert, eps=recalibrated)
+    evaluate(dataclasses.replace(plan(out, copilots=("none", "edm-teacher"), **kw), task=task, pilots=recalibrated), progress=False)
+    assert pilots_ran and set(pilots_ran) == {("noisy", 0.35)}
 
     ran.clear()  # a damaged unit file is rerun, not trusted
     units[0].write_text(units[0].read_text()[:40])

@@ -59,7 +59,11 @@ class UnitStore:
                 if stage in plan.checkpoints and stage not in checkpoints:
                     checkpoints[stage] = file_sha256(plan.checkpoints[stage])
         self._checkpoints = checkpoints
-        self._common = {"format": FORMAT, "task": plan.task.to_dict(), "pipeline_seed": int(plan.pipeline_seed),
+        # the task's eps of every pilot and its default alpha grid are left out: a unit's episodes
+        # depend on its own pilot's eps and its own alpha (in `key`), so changing one pilot's eps
+        # reruns that pilot's units only
+        task = {k: v for k, v in plan.task.to_dict().items() if k not in ("eps", "alphas")}
+        self._common = {"format": FORMAT, "task": task, "pipeline_seed": int(plan.pipeline_seed),
                         "episodes_per_seed": int(plan.episodes_per_seed), "device": plan.device,
                         "teacher_steps": int(plan.teacher_steps), "code": code_digest(), "libraries": library_versions()}
 
