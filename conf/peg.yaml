@@ -38,7 +38,7 @@ stages:
 evaluate:                      # -> results.json / results.md / alpha_sweep.png / fidelity.png
   # calibrated for our scripted expert (DEFAULT_EPS["peg"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.80, noised 0.20, slow 0.65) assume its own expert
-  pilots: {noisy: 0.10, laggy: 0.60, noised: 0.08, slow: 0.68}
+  pilots: {noisy: 0.125, laggy: 0.60, noised: 0.08, slow: 0.72}
   copilots: [none, csa, csa-dagger, ddpm]
   # reduced grid for CPU, low because these tasks are millimetre-precise (DEFAULT_ALPHAS in
   # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K

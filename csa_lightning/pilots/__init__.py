@@ -39,7 +39,10 @@ DEFAULT_EPS: dict[str, dict[str, float]] = {task: dict(eps) for task, eps in PAP
 # at those grid points), physx_cpu, 200 / 300-step limits; success % at each eps (20 episodes):
 #   peg  noisy  0.05: 90, 0.10: 35, 0.20: 0       noised 0.02: 100, 0.05: 75, 0.08: 30, 0.10: 10
 #        laggy  0.50: 70, 0.60: 30, 0.70: 5       slow   0.65: 55, 0.68: 30, 0.70: 20, 0.85: 0
-DEFAULT_EPS["peg"] = {"laggy": 0.60, "noisy": 0.10, "noised": 0.08, "slow": 0.68}
+#   and with episodes=60 (the config's threshold 30 %: the first eps below it), because at the paper's
+#   protocol noisy 0.10 and slow 0.68 landed 53 / 45 %, above the paper's range:
+#        noisy  0.10: 45, 0.125: 25, 0.15: 15, 0.20: 3    slow  0.68: 35, 0.70: 32, 0.72: 18, 0.75: 3
+DEFAULT_EPS["peg"] = {"laggy": 0.60, "noisy": 0.125, "noised": 0.08, "slow": 0.72}
 #   charger  noisy  0.05: 55, 0.10: 30, 0.20: 5   noised 0.03: 95, 0.04: 60, 0.045: 35, 0.0475: 40, 0.05: 15, 0.10: 0
 #            laggy  0.50: 70, 0.60: 45, 0.65: 35, 0.66: 40, 0.68: 10, 0.70: 15, 0.85: 0
 #            slow   0.70: 100, 0.75: 85, 0.77: 50, 0.78: 35, 0.79: 15, 0.80: 0
