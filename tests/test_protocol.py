@@ -194,14 +194,13 @@ def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, m
     import csa_lightning.evaluation.protocol as protocol
 
     ran: list[str] = []
+    pilots_ran: list[tuple[str, float]] = []
     real_rollout = protocol.rollout
 
     def counting_rollout(env, pilot, copilot, alpha, seeds, pilot_seed):
         ran.append(type(copilot).__name__)
         pilots_ran.append((pilot.name, pilot.eps))
         return real_rollout(env, pilot, copilot, alpha, seeds, pilot_seed)
-
-    pilots_ran: list[tuple[str, float]] = []
 
     monkeypatch.setattr(protocol, "rollout", counting_rollout)
     ckpts = {k: str(shutil.copy(v, tmp_path / f"{k}.ckpt")) for k, v in checkpoints.items()}

@@ -63,7 +63,7 @@ the fallback is active (and by default).
 
 Construction, resets and steps run with `csa_lightning.envs.maniskill_speed`'s two bit-identical
 speed-ups (a cheaper quaternion product inside ManiSkill, inference mode): the same trajectories
-as ManiSkill as shipped, about 29 % (peg) and 15 % (charger) less time per CPU episode.
+as ManiSkill as shipped, in less time per CPU episode (`bench/maniskill_episode_cost.py`, README).
 """
 
 from __future__ import annotations
