@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from csa_lightning.datamodules import TransitionDataModule, collect, read_metadata
+from csa_lightning.datamodules.slowed_states import resolve_velocity_dims, slow_down
 from csa_lightning.envs import EnvSpec, register_env
 from csa_lightning.envs.lander import LanderBatchedEnv
 
@@ -102,3 +103,65 @@ def test_successful_episodes_keeps_whole_successful_episodes_across_batches():
     assert data["episode_seed"].tolist() == [0, 1, 2, 5, 6, 7]  # the failed episode (3, 4) is gone; 5-7 is whole
     assert data["episode"].tolist() == [0, 0, 0, 1, 1, 1]
     assert data["action"].dtype == torch.float32 and data["next", "observation"][:, 0].tolist() == [0, 1, 2, 5, 6, 7]
+
+
+def _batch(rows: int = 2000, state_dim: int = 8) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {"observation": torch.randn(rows, state_dim, generator=g), "action": torch.randn(rows, 2, generator=g),
+            "next_observation": torch.randn(rows, state_dim, generator=g)}
+
+
+def test_slowed_states_scale_only_the_velocities_of_a_share_of_rows_by_one_factor_in_0_1():
+    batch, dims = _batch(), [2, 3, 5]
+    out = slow_down(batch, dims, 0.5, torch.Generator().manual_seed(1))
+    others = [d for d in range(8) if d not in dims]
+    torch.testing.assert_close(out["action"], batch["action"], rtol=0, atol=0)
+    for key in ("observation", "next_observation"):
+        torch.testing.assert_close(out[key][:, others], batch[key][:, others], rtol=0, atol=0)
+    ratio = out["observation"][:, dims] / batch["observation"][:, dims]
+    factor = ratio[:, :1]
+    torch.testing.assert_close(ratio, factor.expand_as(ratio))  # one factor per row, on every velocity
+    torch.testing.assert_close(out["next_observation"][:, dims] / batch["next_observation"][:, dims], ratio)
+    assert ((factor >= 0) & (factor <= 1)).all()
+    slowed = (factor < 1).float().mean().item()
+    assert 0.45 < slowed < 0.55, slowed
+    assert factor[factor < 1].std() > 0.2  # spread over (0, 1), not one value
+    again = slow_down(batch, dims, 0.5, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(again["observation"], out["observation"], rtol=0, atol=0)
+    other = slow_down(batch, dims, 0.5, torch.Generator().manual_seed(2))
+    assert not torch.equal(other["observation"], out["observation"])
+    unchanged = slow_down(batch, dims, 0.0, torch.Generator().manual_seed(1))
+    assert all(torch.equal(unchanged[k], batch[k]) for k in batch)
+
+
+def test_only_training_batches_get_slowed_states(dataset):
+    dm = TransitionDataModule(str(dataset), batch_size=256, val_fraction=0.2, slowed_state_fraction=1.0, velocity_dims=[2, 3, 5])
+    rows = list(range(256))
+    for loader, slowed in ((dm.train_dataloader(), True), (dm.val_dataloader(), False)):
+        ds = loader.dataset
+        got = ds.__getitems__(rows)["observation"]
+        raw = ds.data[ds.indices[torch.as_tensor(rows)]]["observation"]
+        assert torch.equal(got[:, [0, 1, 4, 6, 7]], raw[:, [0, 1, 4, 6, 7]])
+        assert (got[:, [2, 3, 5]].abs() <= raw[:, [2, 3, 5]].abs()).all()
+        assert torch.equal(got, raw) is not slowed
+    plain = TransitionDataModule(str(dataset), batch_size=256, val_fraction=0.2)
+    assert plain.train_dataloader().dataset.transform is None
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"slowed_state_fraction": 1.5, "velocity_dims": [2]}, "slowed_state_fraction must be in"),
+     ({"slowed_state_fraction": 0.5}, "set data.velocity_dims"),
+     ({"slowed_state_fraction": 0.5, "velocity_dims": [2, 8]}, r"distinct state indices in \[0, 8\)"),
+     ({"slowed_state_fraction": 0.5, "velocity_dims": [2, 2]}, "distinct state indices")],
+)
+def test_slowed_states_refuse_bad_settings(dataset, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TransitionDataModule(str(dataset), **kwargs)
+
+
+def test_maniskill_tasks_know_their_velocity_entries():
+    from csa_lightning.envs.maniskill import STATE_DIMS
+
+    for task in ("peg", "charger"):
+        assert resolve_velocity_dims(task, None, STATE_DIMS[task]) == tuple(range(9, 18))

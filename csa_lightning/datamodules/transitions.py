@@ -8,9 +8,9 @@ normaliser statistics are known right after construction, so the CLI links them 
 
 from __future__ import annotations
 
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import lightning as L
 import torch
@@ -19,16 +19,19 @@ from torch.utils.data import DataLoader, Dataset
 
 from csa_lightning.datamodules.collection import read_metadata
 from csa_lightning.datamodules.integrity import load_dataset
+from csa_lightning.datamodules.slowed_states import check_fraction, resolve_velocity_dims, slow_down
 from csa_lightning.envs import env_spec
 from csa_lightning.nets import compute_stats
+from csa_lightning.seeds import derived_seed
 from csa_lightning.tasks import Task
 
 
 class TransitionDataset(Dataset):
-    """Rows `indices` of a transition TensorDict; a list of indices fetches a whole batch at once."""
+    """Rows `indices` of a transition TensorDict; a list of indices fetches a whole batch at once.
+    `transform` (e.g. the training loader's slowed states) maps each fetched batch."""
 
-    def __init__(self, data: TensorDict, indices: torch.Tensor) -> None:
-        self.data, self.indices = data, indices
+    def __init__(self, data: TensorDict, indices: torch.Tensor, transform: Callable[[Batch], Batch] | None = None) -> None:
+        self.data, self.indices, self.transform = data, indices, transform
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -36,10 +39,14 @@ class TransitionDataset(Dataset):
     def __getitems__(self, items: list[int]) -> dict[str, torch.Tensor]:
         rows = self.indices[torch.as_tensor(items, dtype=torch.long)]
         batch = self.data[rows]
-        return {"observation": batch["observation"], "action": batch["action"], "next_observation": batch["next", "observation"]}
+        out = {"observation": batch["observation"], "action": batch["action"], "next_observation": batch["next", "observation"]}
+        return self.transform(out) if self.transform is not None else out
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         return {k: v[0] for k, v in self.__getitems__([item]).items()}
+
+
+Batch = dict[str, torch.Tensor]
 
 
 def _identity(batch: Any) -> Any:
@@ -59,6 +66,8 @@ class TransitionDataModule(L.LightningDataModule):
         expert: str | None = None,  # default: the expert that collected the dataset
         expert_kwargs: dict[str, Any] | None = None,
         pilot_eps: dict[str, float] | None = None,  # the task's surrogate eps (the pipeline's evaluate.pilots)
+        slowed_state_fraction: float = 0.0,  # share of training states with slowed velocities (datamodules/slowed_states.py); 0: the data as collected
+        velocity_dims: list[int] | None = None,  # which state entries are velocities (default: the env's known ones)
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -80,6 +89,10 @@ class TransitionDataModule(L.LightningDataModule):
                     )
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+        self.slowed_state_fraction = check_fraction(slowed_state_fraction)
+        self.velocity_dims = (
+            resolve_velocity_dims(env or meta["env"], velocity_dims, int(meta["state_dim"])) if self.slowed_state_fraction > 0 else None
+        )
 
     # --- facts linked into the modules --------------------------------------------------------
     @property
@@ -134,10 +147,10 @@ class TransitionDataModule(L.LightningDataModule):
         return compute_stats(train["observation"], train["action"], train["next", "observation"], low, high)
 
     # --- loaders ------------------------------------------------------------------------------
-    def _loader(self, indices: torch.Tensor, shuffle: bool) -> DataLoader:
+    def _loader(self, indices: torch.Tensor, shuffle: bool, transform: Callable[[Batch], Batch] | None = None) -> DataLoader:
         batch_size = min(self.hparams.batch_size, len(indices))
         return DataLoader(
-            TransitionDataset(self.data, indices),
+            TransitionDataset(self.data, indices, transform),
             batch_size=batch_size,
             shuffle=shuffle,
             drop_last=shuffle,
@@ -147,7 +160,15 @@ class TransitionDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.split[0], shuffle=True)
+        return self._loader(self.split[0], shuffle=True, transform=self._slowed_states())
+
+    def _slowed_states(self) -> Callable[[Batch], Batch] | None:
+        """The training batches' slowed states (validation sees the data as collected); their own
+        generator, so that the shuffle and the models draw what they draw without them."""
+        if self.velocity_dims is None:
+            return None
+        generator = torch.Generator().manual_seed(derived_seed("slowed_states", self.hparams.seed))
+        return partial(slow_down, dims=self.velocity_dims, fraction=self.slowed_state_fraction, generator=generator)
 
     def val_dataloader(self) -> DataLoader:
         if len(self.split[1]) == 0:
