@@ -113,3 +113,22 @@ def test_stage_configs_name_existing_init_args(stage):
     for key in config["model"]["init_args"]:
         assert key in params, f"conf/stages/{stage}.yaml sets {key!r}, not an argument of {cls.__name__}"
         assert key not in ("cond_mixture_gamma", "val_gamma"), f"conf/stages/{stage}.yaml uses the deprecated {key!r}"
+
+
+PIPELINE_CONFIGS = sorted(p.relative_to(ROOT).as_posix() for p in [*ROOT.glob("conf/*.yaml"), *ROOT.glob("conf/smoke/*.yaml")])
+
+
+@pytest.mark.parametrize("path", PIPELINE_CONFIGS)
+def test_pipeline_configs_pass_stages_only_existing_data_and_model_arguments(path):
+    """A mistyped `--data.<key>` in a stage's args fails only after the stages before it have trained."""
+    from csa_lightning.datamodules import TransitionDataModule
+
+    config = yaml.safe_load((ROOT / path).read_text())
+    data_params = inspect.signature(TransitionDataModule.__init__).parameters
+    for name, stage in config["stages"].items():
+        for arg in stage.get("args", []):
+            key = str(arg).lstrip("-").split("=", 1)[0]
+            if key.startswith("data."):
+                assert key[len("data."):] in data_params, f"{path}: stages.{name} passes --{key}, not a TransitionDataModule argument"
+        if "config" in stage:
+            assert (ROOT / stage["config"]).is_file(), f"{path}: stages.{name}.config {stage['config']} does not exist"
