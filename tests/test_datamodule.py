@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from csa_lightning.datamodules import TransitionDataModule, collect, read_metadata
-from csa_lightning.datamodules.slowed_states import resolve_velocity_dims, slow_down
+from csa_lightning.datamodules.slowed_states import KNOWN_GRIPPERS, GripperTargets, resolve_velocity_dims, slow_down
 from csa_lightning.envs import EnvSpec, register_env
 from csa_lightning.envs.lander import LanderBatchedEnv
 
@@ -134,6 +134,25 @@ def test_slowed_states_scale_only_the_velocities_of_a_share_of_rows_by_one_facto
     assert all(torch.equal(unchanged[k], batch[k]) for k in batch)
 
 
+def test_slowed_states_hold_open_fingers_at_the_slowed_open_command():
+    batch, dims, gripper = _batch(), [2, 3, 5], GripperTargets((0, 1), -0.01, 0.04)
+    for key in ("observation", "next_observation"):
+        batch[key][:, :2] = torch.where(torch.arange(2000)[:, None] % 2 == 0, 0.04, 0.015)  # open / closed on an object
+    out = slow_down(batch, dims, 0.5, torch.Generator().manual_seed(1), gripper)
+    factor = out["observation"][:, 2] / batch["observation"][:, 2]
+    slowed = factor < 1
+    for key in ("observation", "next_observation"):
+        expected = torch.minimum(batch[key][:, :2], (-0.01 + (factor[:, None] + 1) / 2 * 0.05))
+        torch.testing.assert_close(out[key][slowed, :2], expected[slowed])
+        assert torch.equal(out[key][~slowed], batch[key][~slowed])  # rows not chosen: as collected
+    is_open = batch["observation"][:, 0] == 0.04
+    assert (out["observation"][slowed & is_open, 0] < 0.04).all()
+    assert torch.equal(out["observation"][~is_open, :2], batch["observation"][~is_open, :2])  # closed: cap >= -0.01 + 0.025
+    # without the gripper, the fingers are left alone
+    plain = slow_down(batch, dims, 0.5, torch.Generator().manual_seed(1))
+    assert torch.equal(plain["observation"][:, :2], batch["observation"][:, :2])
+
+
 def test_only_training_batches_get_slowed_states(dataset):
     dm = TransitionDataModule(str(dataset), batch_size=256, val_fraction=0.2, slowed_state_fraction=1.0, velocity_dims=[2, 3, 5])
     rows = list(range(256))
@@ -165,3 +184,6 @@ def test_maniskill_tasks_know_their_velocity_entries():
 
     for task in ("peg", "charger"):
         assert resolve_velocity_dims(task, None, STATE_DIMS[task]) == tuple(range(9, 18))
+        gripper = KNOWN_GRIPPERS[task]
+        assert gripper.dims == (7, 8)
+        torch.testing.assert_close(gripper.open_target(torch.tensor([-1.0, 1.0])), torch.tensor([-0.01, 0.04]))

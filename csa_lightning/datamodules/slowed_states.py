@@ -1,14 +1,18 @@
 """Slowed states: expert transitions whose joint velocities are scaled down (issue 14, the slow pilot).
 
-A slow operator (the paper's slow surrogate, (1 - eps) * expert action) drives the arm along the
-expert's path at a fraction of its speed, so its states carry joint velocities the expert's data
-never shows. A copilot trained on the expert's states alone reads them as the expert's pause
-before a grasp and answers with a pause: assistance then slows the arm further (README, issue 14).
+A slow operator (the paper's slow surrogate, c * expert action with c = 1 - eps) drives the arm along
+the expert's path at a fraction of its speed, and its gripper command is scaled too, so its open
+fingers stop where the scaled command's position target holds them. Its states carry joint
+velocities and finger openings the expert's data never shows. A copilot trained on the expert's
+states alone reads them as the expert's pause before a grasp, or as a grasp under way, and answers
+with a pause or a flipped gripper (README, issue 14).
 
 `slow_down` shows the copilot those states during training: a random `fraction` of the states in
-each training batch get their velocity entries multiplied by a factor drawn from U(0, 1); every
-other entry, and the action label, stay as collected. The next state's velocities get the same
-factor, so the intent direction d(s, s_n) keeps the real transition's position change. The label
+each training batch get a factor c ~ U(0, 1); their velocity entries are multiplied by c and, where
+the gripper is known (`GripperTargets`), each finger is held no wider than the target of the open
+command c (a closed or closing finger is left as it is). Every other entry, and the action label,
+stay as collected. The next state gets the same c, so the intent direction d(s, s_n) keeps the real
+transition's arm motion. The label
 is the expert's action at the unslowed state: it is the action a slowed state still calls for, up
 to the scripted expert's velocity damping term (experts/maniskill_scripted_controller.py, which
 the data does not let us recompute). Only the teacher and the student train on slowed states;
@@ -17,16 +21,30 @@ the forward model must learn real dynamics and does not.
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import torch
 from torch import Tensor
 
-# What a ManiSkill flat state observation holds at 9..17 (qpos 9, then qvel 9; envs/maniskill.py)
-from csa_lightning.envs.maniskill import JOINT_VELOCITY_DIMS as MANISKILL_VELOCITY_DIMS
+from csa_lightning.envs.maniskill import FINGER_DIMS, GRIPPER_TARGET_RANGE, JOINT_VELOCITY_DIMS
 
-# env name -> the state entries that are velocities, for the tasks this package ships
-KNOWN_VELOCITY_DIMS: dict[str, tuple[int, ...]] = {"peg": MANISKILL_VELOCITY_DIMS, "charger": MANISKILL_VELOCITY_DIMS}
+
+class GripperTargets(NamedTuple):
+    """Where a position-controlled gripper's fingers sit in the state, and the finger position targets
+    of the gripper actions -1 and +1 (the action maps linearly in between)."""
+
+    dims: tuple[int, ...]
+    closed: float
+    open: float
+
+    def open_target(self, command: Tensor) -> Tensor:
+        """The finger target of the gripper action `command` in [-1, 1]."""
+        return self.closed + (command + 1.0) / 2.0 * (self.open - self.closed)
+
+
+# env name -> the state entries that are velocities / the gripper, for the tasks this package ships
+KNOWN_VELOCITY_DIMS: dict[str, tuple[int, ...]] = {"peg": JOINT_VELOCITY_DIMS, "charger": JOINT_VELOCITY_DIMS}
+KNOWN_GRIPPERS: dict[str, GripperTargets] = {task: GripperTargets(FINGER_DIMS, *GRIPPER_TARGET_RANGE) for task in ("peg", "charger")}
 
 
 def resolve_velocity_dims(env: str, given: Sequence[int] | None, state_dim: int) -> tuple[int, ...]:
@@ -52,9 +70,11 @@ def check_fraction(fraction: float) -> float:
     return fraction
 
 
-def slow_down(batch: Mapping[str, Tensor], dims: Sequence[int], fraction: float, generator: torch.Generator) -> dict[str, Tensor]:
-    """A copy of `batch` whose rows, each with probability `fraction`, have their `dims` entries of
-    ``observation`` and ``next_observation`` scaled by one factor c ~ U(0, 1) per row."""
+def slow_down(batch: Mapping[str, Tensor], dims: Sequence[int], fraction: float, generator: torch.Generator,
+              gripper: GripperTargets | None = None) -> dict[str, Tensor]:
+    """A copy of `batch` whose rows, each with probability `fraction`, get one factor c ~ U(0, 1): their
+    `dims` entries of ``observation`` and ``next_observation`` are scaled by c and, with a `gripper`,
+    its fingers are capped at `gripper.open_target(c)`."""
     out = dict(batch)
     if fraction <= 0.0:
         return out
@@ -65,8 +85,12 @@ def slow_down(batch: Mapping[str, Tensor], dims: Sequence[int], fraction: float,
     for key in ("observation", "next_observation"):
         x = batch[key].clone()
         x[:, index] = x[:, index] * factor.to(x.dtype)[:, None]
+        if gripper is not None:
+            fingers = torch.as_tensor(gripper.dims, dtype=torch.long)
+            cap = torch.where(chosen, gripper.open_target(factor), torch.full((rows,), float("inf"))).to(x.dtype)
+            x[:, fingers] = torch.minimum(x[:, fingers], cap[:, None])
         out[key] = x
     return out
 
 
-__all__ = ["KNOWN_VELOCITY_DIMS", "check_fraction", "resolve_velocity_dims", "slow_down"]
+__all__ = ["GripperTargets", "KNOWN_GRIPPERS", "KNOWN_VELOCITY_DIMS", "check_fraction", "resolve_velocity_dims", "slow_down"]

@@ -4,6 +4,8 @@ The dataset (written by `csa_lightning.datamodules.collection`) stays on disk as
 batch is one fancy-indexed read (`__getitems__`), not B per-item calls. Train / val are split by
 episode so validation measures generalisation to unseen episodes. Dimensions, action bounds and
 normaliser statistics are known right after construction, so the CLI links them into the modules.
+With `slowed_state_fraction` > 0 the training batches (never the validation ones) also show the
+states a slower operator reaches (`csa_lightning.datamodules.slowed_states`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from csa_lightning.datamodules.collection import read_metadata
 from csa_lightning.datamodules.integrity import load_dataset
-from csa_lightning.datamodules.slowed_states import check_fraction, resolve_velocity_dims, slow_down
+from csa_lightning.datamodules.slowed_states import KNOWN_GRIPPERS, check_fraction, resolve_velocity_dims, slow_down
 from csa_lightning.envs import env_spec
 from csa_lightning.nets import compute_stats
 from csa_lightning.seeds import derived_seed
@@ -68,6 +70,7 @@ class TransitionDataModule(L.LightningDataModule):
         pilot_eps: dict[str, float] | None = None,  # the task's surrogate eps (the pipeline's evaluate.pilots)
         slowed_state_fraction: float = 0.0,  # share of training states with slowed velocities (datamodules/slowed_states.py); 0: the data as collected
         velocity_dims: list[int] | None = None,  # which state entries are velocities (default: the env's known ones)
+        slowed_gripper: bool = True,  # slowed states also hold the fingers at the slowed open command (envs in KNOWN_GRIPPERS)
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -168,7 +171,8 @@ class TransitionDataModule(L.LightningDataModule):
         if self.velocity_dims is None:
             return None
         generator = torch.Generator().manual_seed(derived_seed("slowed_states", self.hparams.seed))
-        return partial(slow_down, dims=self.velocity_dims, fraction=self.slowed_state_fraction, generator=generator)
+        gripper = KNOWN_GRIPPERS.get(self.hparams.env or self.metadata["env"]) if self.hparams.slowed_gripper else None
+        return partial(slow_down, dims=self.velocity_dims, fraction=self.slowed_state_fraction, generator=generator, gripper=gripper)
 
     def val_dataloader(self) -> DataLoader:
         if len(self.split[1]) == 0:

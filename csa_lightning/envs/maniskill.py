@@ -92,6 +92,10 @@ from csa_lightning.envs.maniskill_privileged import (
 TASKS: dict[str, str] = {"peg": "PegInsertionSide-v1", "charger": "PlugCharger-v1"}
 STATE_DIMS: dict[str, int] = {"peg": 43, "charger": 46}
 JOINT_VELOCITY_DIMS: tuple[int, ...] = tuple(range(9, 18))  # qvel in both tasks' observation (layout above)
+FINGER_DIMS: tuple[int, ...] = (7, 8)  # the Panda's two finger joints in qpos (layout above)
+# The Panda gripper's pd_joint_pos targets for actions -1 / +1 (mani_skill/agents/robots/panda/panda.py:
+# lower -0.01, "a trick to have force when the object is thin", upper 0.04)
+GRIPPER_TARGET_RANGE: tuple[float, float] = (-0.01, 0.04)
 DEFAULT_MAX_EPISODE_STEPS: dict[str, int] = {"peg": 200, "charger": 300}
 CHARGER_SUCCESS_ANGLE = 0.2  # rad; PlugCharger-v1.evaluate(): dist <= 5e-3 and angle <= 0.2
 REWARD_MODES = ("sparse", "dense", "normalized_dense")
