@@ -1,4 +1,4 @@
-"""Slowed states: expert transitions whose joint velocities are scaled down (issue 14, the slow pilot).
+"""Slowed states: expert transitions as a slower operator would reach them (issue 14, the slow pilot).
 
 A slow operator (the paper's slow surrogate, c * expert action with c = 1 - eps) drives the arm along
 the expert's path at a fraction of its speed, and its gripper command is scaled too, so its open
@@ -12,11 +12,10 @@ each training batch get a factor c ~ U(0, 1); their velocity entries are multipl
 the gripper is known (`GripperTargets`), each finger is held no wider than the target of the open
 command c (a closed or closing finger is left as it is). Every other entry, and the action label,
 stay as collected. The next state gets the same c, so the intent direction d(s, s_n) keeps the real
-transition's arm motion. The label
-is the expert's action at the unslowed state: it is the action a slowed state still calls for, up
-to the scripted expert's velocity damping term (experts/maniskill_scripted_controller.py, which
-the data does not let us recompute). Only the teacher and the student train on slowed states;
-the forward model must learn real dynamics and does not.
+transition's arm motion. The label is the expert's action at the unslowed state: the action a
+slowed state still calls for, up to the scripted expert's velocity damping term
+(experts/maniskill_scripted_controller.py; the data does not let us recompute it). Only the
+teacher and the student train on slowed states; the forward model must learn real dynamics.
 """
 
 from __future__ import annotations

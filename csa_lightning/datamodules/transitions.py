@@ -27,6 +27,8 @@ from csa_lightning.nets import compute_stats
 from csa_lightning.seeds import derived_seed
 from csa_lightning.tasks import Task
 
+Batch = dict[str, torch.Tensor]
+
 
 class TransitionDataset(Dataset):
     """Rows `indices` of a transition TensorDict; a list of indices fetches a whole batch at once.
@@ -48,9 +50,6 @@ class TransitionDataset(Dataset):
         return {k: v[0] for k, v in self.__getitems__([item]).items()}
 
 
-Batch = dict[str, torch.Tensor]
-
-
 def _identity(batch: Any) -> Any:
     return batch
 
@@ -68,7 +67,7 @@ class TransitionDataModule(L.LightningDataModule):
         expert: str | None = None,  # default: the expert that collected the dataset
         expert_kwargs: dict[str, Any] | None = None,
         pilot_eps: dict[str, float] | None = None,  # the task's surrogate eps (the pipeline's evaluate.pilots)
-        slowed_state_fraction: float = 0.0,  # share of training states with slowed velocities (datamodules/slowed_states.py); 0: the data as collected
+        slowed_state_fraction: float = 0.0,  # share of training states slowed down (datamodules/slowed_states.py); 0: the data as collected
         velocity_dims: list[int] | None = None,  # which state entries are velocities (default: the env's known ones)
         slowed_gripper: bool = True,  # slowed states also hold the fingers at the slowed open command (envs in KNOWN_GRIPPERS)
     ) -> None:
