@@ -27,22 +27,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.datamodules.collection import read_metadata  # noqa: E402
 from csa_lightning.datamodules.integrity import load_dataset  # noqa: E402
-from csa_lightning.datamodules.slowed_states import KNOWN_GRIPPERS, resolve_velocity_dims  # noqa: E402
+from csa_lightning.datamodules.slowed_states import KNOWN_GRIPPERS, resolve_velocity_dims, slowed  # noqa: E402
 from csa_lightning.pipeline import Pipeline  # noqa: E402
 from csa_lightning.seeds import derived_seed  # noqa: E402
 
 ARM, GRIPPER = slice(0, 6), 6
 
 
-def slowed(state: torch.Tensor, env: str, c: float) -> torch.Tensor:
-    """The states at one factor c: what `slow_down` makes of a row it picks with factor c."""
-    out = state.clone()
-    out[:, list(resolve_velocity_dims(env, None, state.shape[1]))] *= c
-    gripper = KNOWN_GRIPPERS.get(env)
-    if gripper is not None:
-        fingers = list(gripper.dims)
-        out[:, fingers] = out[:, fingers].clamp(max=float(gripper.open_target(torch.tensor(c))))
-    return out
+def slowed_states(state: torch.Tensor, env: str, c: float) -> torch.Tensor:
+    """Every row slowed by the one factor c, as `slow_down` slows the rows it picks."""
+    dims = resolve_velocity_dims(env, None, state.shape[1])
+    return slowed(state, dims, torch.full((state.shape[0],), c), KNOWN_GRIPPERS.get(env))
 
 
 def measure(copilot: CSACopilot, state: torch.Tensor, user: torch.Tensor, expert: torch.Tensor, alpha: float) -> dict:
@@ -74,7 +69,7 @@ def main() -> None:
         copilot = CSACopilot.from_checkpoint(a.checkpoint, dagger=dagger)
         out["copilots"][name] = {
             label: {str(alpha): measure(copilot, s, user, expert, alpha) for alpha in map(float, a.alphas.split(","))}
-            for label, s in (("expert_states", state), ("slowed_states", slowed(state, task.env, c)))
+            for label, s in (("expert_states", state), ("slowed_states", slowed_states(state, task.env, c)))
         }
     print(json.dumps(out, indent=1))
 

@@ -69,27 +69,36 @@ def check_fraction(fraction: float) -> float:
     return fraction
 
 
-def slow_down(batch: Mapping[str, Tensor], dims: Sequence[int], fraction: float, generator: torch.Generator,
-              gripper: GripperTargets | None = None) -> dict[str, Tensor]:
-    """A copy of `batch` whose rows, each with probability `fraction`, get one factor c ~ U(0, 1): their
-    `dims` entries of ``observation`` and ``next_observation`` are scaled by c and, with a `gripper`,
-    its fingers are capped at `gripper.open_target(c)`."""
-    out = dict(batch)
-    if fraction <= 0.0:
-        return out
-    rows = batch["observation"].shape[0]
-    chosen = torch.rand(rows, generator=generator) < fraction
-    factor = torch.where(chosen, torch.rand(rows, generator=generator), torch.ones(rows))
+def slowed(x: Tensor, dims: Sequence[int], factor: Tensor, gripper: GripperTargets | None = None,
+           rows: Tensor | None = None) -> Tensor:
+    """A copy of states `x` [B, S] with each row's `dims` scaled by its `factor` [B] and, with a
+    `gripper`, its fingers capped at `gripper.open_target(factor)`; only `rows` (a bool mask; default
+    all) are changed."""
+    rows = torch.ones(x.shape[0], dtype=torch.bool) if rows is None else rows
+    factor = torch.where(rows, factor, torch.ones_like(factor))
+    out = x.clone()
     index = torch.as_tensor(list(dims), dtype=torch.long)
-    for key in ("observation", "next_observation"):
-        x = batch[key].clone()
-        x[:, index] = x[:, index] * factor.to(x.dtype)[:, None]
-        if gripper is not None:
-            fingers = torch.as_tensor(gripper.dims, dtype=torch.long)
-            cap = torch.where(chosen, gripper.open_target(factor), torch.full((rows,), float("inf"))).to(x.dtype)
-            x[:, fingers] = torch.minimum(x[:, fingers], cap[:, None])
-        out[key] = x
+    out[:, index] = out[:, index] * factor.to(x.dtype)[:, None]
+    if gripper is not None:
+        fingers = torch.as_tensor(gripper.dims, dtype=torch.long)
+        cap = torch.where(rows, gripper.open_target(factor), torch.full_like(factor, float("inf"))).to(x.dtype)
+        out[:, fingers] = torch.minimum(out[:, fingers], cap[:, None])
     return out
 
 
-__all__ = ["GripperTargets", "KNOWN_GRIPPERS", "KNOWN_VELOCITY_DIMS", "check_fraction", "resolve_velocity_dims", "slow_down"]
+def slow_down(batch: Mapping[str, Tensor], dims: Sequence[int], fraction: float, generator: torch.Generator,
+              gripper: GripperTargets | None = None) -> dict[str, Tensor]:
+    """A copy of `batch` whose rows, each with probability `fraction`, get one factor c ~ U(0, 1): their
+    ``observation`` and ``next_observation`` become `slowed(..., c)`."""
+    out = dict(batch)
+    if fraction <= 0.0:
+        return out
+    n = batch["observation"].shape[0]
+    chosen = torch.rand(n, generator=generator) < fraction
+    factor = torch.rand(n, generator=generator)
+    for key in ("observation", "next_observation"):
+        out[key] = slowed(batch[key], dims, factor, gripper, chosen)
+    return out
+
+
+__all__ = ["GripperTargets", "KNOWN_GRIPPERS", "KNOWN_VELOCITY_DIMS", "check_fraction", "resolve_velocity_dims", "slow_down", "slowed"]
