@@ -27,8 +27,8 @@ machine state:
         CSA_NUM_THREADS=1 .venv/bin/python bench/maniskill_episode_cost.py --task charger --gc-every-rebuilds $g
     done
 
-``--no-speedups`` runs ManiSkill as shipped, without the env's two bit-identical speed-ups
-(`csa_lightning.envs.maniskill_speed`: a cheaper quaternion product, inference mode). The timers
+``--no-speedups`` runs ManiSkill as shipped, without the env's bit-identical speed-ups
+(`csa_lightning.envs.maniskill_speed`: pose algebra, grasp test, pose reads, inference mode). The timers
 add a little overhead of their own, the same with or without.
 """
 

@@ -61,9 +61,10 @@ On a machine without a Vulkan render device, `ensure_render_fallback()` is appli
 envs are built (see `csa_lightning.envs.headless`); ``render_backend="none"`` is used whenever
 the fallback is active (and by default).
 
-Construction, resets and steps run with `csa_lightning.envs.maniskill_speed`'s two bit-identical
-speed-ups (a cheaper quaternion product inside ManiSkill, inference mode): the same trajectories
-as ManiSkill as shipped, in less time per CPU episode (`bench/maniskill_episode_cost.py`, README).
+Construction, resets and steps run with `csa_lightning.envs.maniskill_speed`'s bit-identical
+speed-ups (cheaper pose algebra, grasp test and pose reads inside ManiSkill, inference mode): the
+same trajectories as ManiSkill as shipped, in less time per CPU episode
+(`bench/maniskill_episode_cost.py`, README).
 """
 
 from __future__ import annotations
