@@ -23,7 +23,7 @@ stages:
     # the predecessor's budget, conf/stages/ddpm.yaml: 30k steps x batch 4096
 evaluate:
   pilots: {noisy: 0.30, laggy: 0.85, noised: 0.45, slow: 0.47}   # paper app. "Surrogate Flaw Parameters"
-  copilots: [none, ddpm, edm-teacher, csa, csa-dagger]   # edm-teacher (35 NFE per step) dominates the cost: on a 2-core CPU pass --copilots none,ddpm,csa,csa-dagger
+  copilots: [none, ddpm, edm-teacher, csa, csa-dagger]   # edm-teacher: 2n - 1 NFE per step for the n of its 18 levels below sigma(alpha) (9 at 0.2, 19 at 0.5, 35 at 1)
   alphas: [0.1, 0.2, 0.3, 0.4, 0.5, 0.7]
   seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
   episodes_per_seed: 30
