@@ -2,7 +2,8 @@
 # train on batches where half of the states have their joint velocities scaled by c ~ U(0, 1) and their
 # open fingers held at the slowed open command c's target
 # (data.slowed_state_fraction, csa_lightning/datamodules/slowed_states.py); the forward model and the
-# DDPM baseline are those of conf/charger.yaml (train that first). Not run yet: README, "Slowed training states".
+# DDPM baseline are those of conf/charger.yaml (train that first). Measured (README, "Slowed training states"):
+# it does not rescue the charger's slow pilot (CSA 0.0 %, CSA-dagger 5.0 %, against 23.7 % for the bare pilot).
 #   python -m csa_lightning fit --config conf/charger.yaml --stages forward,ddpm --skip_evaluate
 #   python -m csa_lightning fit --config conf/charger_slowed.yaml
 seed: 0
