@@ -110,6 +110,9 @@ def quaternion_to_axis_angle_one_row(original: Callable[..., torch.Tensor]) -> C
     return quaternion_to_axis_angle
 
 
+_module = functools.lru_cache(maxsize=None)(importlib.import_module)  # per-step callers: no import machinery
+
+
 @functools.lru_cache(maxsize=None)
 def _tables(device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     with torch.inference_mode(False):
@@ -169,23 +172,23 @@ def _one_pose_per_action(original: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def _grasp_test_after_force(original: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
-    common = importlib.import_module("mani_skill.utils.common")
+    common = _module("mani_skill.utils.common")
 
     @functools.wraps(original)
     def is_grasping_or_not_touching(self: Any, object: Any, min_force: float = 0.5, max_angle: float = 85) -> torch.Tensor:
         if self.scene.gpu_sim_enabled:
             return original(self, object, min_force, max_angle)
         forces = _pairwise_contact_forces(self.scene, (self.finger1_link, self.finger2_link), object)
-        flags = [torch.linalg.norm(f, axis=1) >= min_force for f in forces]
-        if not bool((flags[0] & flags[1]).any()):  # ManiSkill's lflag or rflag is False on every row
-            return flags[0] & flags[1]
+        pushing = (torch.linalg.norm(forces[0], axis=1) >= min_force) & (torch.linalg.norm(forces[1], axis=1) >= min_force)
+        if not bool(pushing.any()):  # ManiSkill's lflag or rflag is False on every row
+            return pushing
         # ManiSkill's test from here on, with the 4x4 matrices of the finger poses reduced to the
         # one column it reads ("direction to open the gripper"), computed by the same operations
         ldirection = _y_axis(self.finger1_link.pose.q)
         rdirection = -_y_axis(self.finger2_link.pose.q)
         langle = common.compute_angle_between(ldirection, forces[0])
         rangle = common.compute_angle_between(rdirection, forces[1])
-        return flags[0] & flags[1] & (torch.rad2deg(langle) <= max_angle) & (torch.rad2deg(rangle) <= max_angle)
+        return pushing & (torch.rad2deg(langle) <= max_angle) & (torch.rad2deg(rangle) <= max_angle)
 
     return is_grasping_or_not_touching
 
@@ -194,8 +197,7 @@ def _pairwise_contact_forces(scene: Any, links: tuple[Any, ...], other: Any) -> 
     """``scene.get_pairwise_contact_forces(link, other)`` for each link (CPU), in one pass over
     PhysX's contacts instead of one pass per link, each reading a contact's bodies once: the same
     contacts in the same order, summed by ManiSkill's own `compute_total_impulse`."""
-    common = importlib.import_module("mani_skill.utils.common")
-    sapien_utils = importlib.import_module("mani_skill.utils.sapien_utils")
+    common, sapien_utils = _module("mani_skill.utils.common"), _module("mani_skill.utils.sapien_utils")
     entities = [link._bodies[0].entity for link in links]
     target = other._bodies[0].entity
     pairs: list[list[tuple[Any, bool]]] = [[] for _ in links]
@@ -266,7 +268,7 @@ def disabled() -> Iterator[None]:
     Build the env inside the block too: tensors made under inference mode cannot be updated
     in place outside it."""
     with _LOCK:
-        previous = _STATE["enabled"], _STATE["installed"]
+        previous = _STATE["enabled"]
         _STATE["enabled"] = False
         _install(False)
         _STATE["installed"] = False
@@ -274,7 +276,7 @@ def disabled() -> Iterator[None]:
         yield
     finally:
         with _LOCK:
-            _STATE["enabled"] = previous[0]
-            if previous[0]:
+            _STATE["enabled"] = previous
+            if previous:
                 _install(True)
                 _STATE["installed"] = True
