@@ -184,10 +184,16 @@ def charger_dense_reward(privileged: torch.Tensor, success: torch.Tensor) -> tor
     return torch.where(success.reshape(-1), torch.full_like(reward, CHARGER_DENSE_MAX), reward).float()
 
 
+@functools.lru_cache(maxsize=None)
+def _robot_base_xy(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    with torch.inference_mode(False):  # usable inside and outside the env's inference mode
+        return torch.tensor(ROBOT_BASE_XY, dtype=dtype, device=device)
+
+
 def crashed(privileged: torch.Tensor) -> torch.Tensor:
     """bool[n]: object below the table top by more than 5 cm, or outside the robot's workspace."""
     obj = privileged[:, PRIV_OBJ]
-    base = torch.tensor(ROBOT_BASE_XY, dtype=obj.dtype, device=obj.device)
+    base = _robot_base_xy(obj.dtype, obj.device)
     far = torch.linalg.norm(obj[:, :2] - base, dim=1) > CRASH_MAX_XY_DIST
     return (obj[:, 2] < CRASH_MIN_Z) | far
 

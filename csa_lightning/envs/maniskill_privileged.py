@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import numpy as np
 import torch
 
 # (name, width) in layout order; `PRIVILEGED_FIELDS` is the single definition of the table above
@@ -79,4 +80,8 @@ def pack_privileged(fields: Mapping[str, torch.Tensor], n: int) -> torch.Tensor:
     missing = [name for name, _ in PRIVILEGED_FIELDS if name not in fields]
     if missing:
         raise KeyError(f"privileged fields missing: {missing}")
-    return torch.cat([fields[name].float().reshape(n, width) for name, width in PRIVILEGED_FIELDS], dim=1)
+    parts = [(fields[name], width) for name, width in PRIVILEGED_FIELDS]
+    if all(t.device.type == "cpu" and not t.requires_grad for t, _ in parts):
+        # one NumPy concatenation instead of a float() and a reshape per field (the same float32 values)
+        return torch.from_numpy(np.concatenate([t.numpy().astype(np.float32, copy=False).reshape(n, width) for t, width in parts], axis=1))
+    return torch.cat([t.float().reshape(n, width) for t, width in parts], dim=1)

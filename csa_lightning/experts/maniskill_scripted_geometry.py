@@ -2,7 +2,7 @@
 last dimension, poses as (position [..., 3], quaternion [..., 4]) pairs.
 
 Products and inverses of quaternions are ManiSkill's (`mani_skill.utils.geometry.rotation_conversions`,
-taken from pytorch3d). Three helpers stay hand-written although that module has a counterpart,
+taken from pytorch3d), computed bit for bit in fewer torch ops by `csa_lightning.envs.maniskill_speed_ops`. Three helpers stay hand-written although that module has a counterpart,
 because the counterpart rounds differently and a seed would then no longer replay the expert's
 episodes (nor the evaluation results) of this code base: `quat_apply` (the library's
 ``quaternion_apply`` computes ``q v q*``; up to 1.2e-6 apart on unit inputs), `quat_to_rotvec`
@@ -14,7 +14,7 @@ episodes (nor the evaluation results) of this code base: `quat_apply` (the libra
 from __future__ import annotations
 
 import torch
-from mani_skill.utils.geometry.rotation_conversions import quaternion_invert, quaternion_raw_multiply
+from csa_lightning.envs.maniskill_speed_ops import quaternion_invert, quaternion_raw_multiply  # ManiSkill's, bit for bit
 from torch import Tensor
 
 
