@@ -25,7 +25,7 @@ returns (the same operations on the same elements, or work whose result is not u
     once; the joints' drive targets are set from one NumPy view instead of a tensor per joint.
 * The Panda's grasp test ``is_grasping`` is the AND of "each finger pushes with at least
   ``min_force``" and an angle condition. The finger forces come from one pass over PhysX's contacts
-  instead of one per finger (ManiSkill's loop reads each contact's bodies up to four times), a
+  instead of one per finger, matching rigid bodies instead of reading each contact's entities, a
   finger without contact gets its zero force without the impulse sum; when a finger's force is
   below ``min_force`` on every row the test is False and stops there (every step before the
   grasp); the angles read one column of each finger's rotation instead of a 4x4 matrix.
@@ -115,21 +115,22 @@ def _grasp_test_after_force(original: Callable[..., torch.Tensor]) -> Callable[.
 def _pairwise_contact_forces(scene: Any, links: tuple[Any, ...], other: Any) -> list[torch.Tensor]:
     """``scene.get_pairwise_contact_forces(link, other)`` for each link (CPU), in one pass over
     PhysX's contacts instead of one pass per link, each reading a contact's bodies once: the same
-    contacts in the same order, summed by ManiSkill's own `compute_total_impulse`."""
+    contacts in the same order, summed by ManiSkill's own `compute_total_impulse`. ManiSkill matches
+    a contact's bodies by their entities; a CPU link or actor entity has one rigid body, so its
+    component (``_bodies[0]``) is compared instead, which skips two getter calls per contact."""
     common, sapien_utils = arm.cached_import("mani_skill.utils.common"), arm.cached_import("mani_skill.utils.sapien_utils")
-    entities = [link._bodies[0].entity for link in links]
-    target = other._bodies[0].entity
+    bodies = [link._bodies[0] for link in links]
+    target = other._bodies[0]
     pairs: list[list[tuple[Any, bool]]] = [[] for _ in links]
     for contact in scene.px.get_contacts():
         body0, body1 = contact.bodies
-        entity0, entity1 = body0.entity, body1.entity
-        if entity1 == target:
-            for k, entity in enumerate(entities):
-                if entity0 == entity:
+        if body1 == target:
+            for k, body in enumerate(bodies):
+                if body0 == body:
                     pairs[k].append((contact, True))
-        elif entity0 == target:
-            for k, entity in enumerate(entities):
-                if entity1 == entity:
+        elif body0 == target:
+            for k, body in enumerate(bodies):
+                if body1 == body:
                     pairs[k].append((contact, False))
     # no contact: ManiSkill's float64 zeros as float32, divided by the timestep, are float32 zeros
     return [common.to_tensor(sapien_utils.compute_total_impulse(p))[None, :] / scene.px.timestep if p
