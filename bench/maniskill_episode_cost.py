@@ -28,7 +28,7 @@ machine state:
     done
 
 ``--no-speedups`` runs ManiSkill as shipped, without the env's bit-identical speed-ups
-(`csa_lightning.envs.maniskill_speed`: pose algebra, grasp test, pose reads, inference mode). The timers
+(`csa_lightning.envs.maniskill_speed`: rotation algebra, the arm controller, grasp test, pose reads, inference mode). The timers
 add a little overhead of their own, the same with or without.
 """
 

@@ -62,8 +62,8 @@ envs are built (see `csa_lightning.envs.headless`); ``render_backend="none"`` is
 the fallback is active (and by default).
 
 Construction, resets and steps run with `csa_lightning.envs.maniskill_speed`'s bit-identical
-speed-ups (cheaper pose algebra, grasp test and pose reads inside ManiSkill, inference mode): the
-same trajectories as ManiSkill as shipped, in less time per CPU episode
+speed-ups (cheaper rotation algebra, arm controller, grasp test and pose reads inside ManiSkill,
+inference mode): the same trajectories as ManiSkill as shipped, in less time per CPU episode
 (`bench/maniskill_episode_cost.py`, README).
 """
 
