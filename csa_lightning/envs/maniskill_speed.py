@@ -144,8 +144,7 @@ def _pose_product_one_row(original: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(original)
     def __mul__(self: Any, other: Any) -> Any:
         a, b = self.raw_pose, getattr(other, "raw_pose", None)
-        if (b is None or a.shape != (1, 7) or b.shape != (1, 7) or a.device.type != "cpu" or b.device.type != "cpu"
-                or a.dtype != torch.float32 or b.dtype != torch.float32):
+        if b is None or not ops.numpy_rows((1, 7), a, b):
             return original(self, other)
         return type(self)(raw_pose=ops.pose_product_one_row(a, b))
 
@@ -160,8 +159,7 @@ def _charger_distance_one_row(original: Callable[..., Any]) -> Callable[..., Any
     @functools.wraps(original)
     def _compute_distance(self: Any) -> tuple[torch.Tensor, torch.Tensor]:
         obj, goal = self.charger.pose.raw_pose, self.goal_pose.raw_pose
-        if (self.gpu_sim_enabled or obj.shape != (1, 7) or goal.shape != (1, 7)
-                or obj.dtype != torch.float32 or goal.dtype != torch.float32):
+        if self.gpu_sim_enabled or not ops.numpy_rows((1, 7), obj, goal):
             return original(self)
         obj, goal = obj.numpy(), goal.numpy()
         distance = torch.linalg.norm(torch.from_numpy(goal[:, :3] - obj[:, :3]), axis=1)

@@ -110,8 +110,8 @@ def target_pose_one_row(original: Callable[..., Any]) -> Callable[..., Any]:
 
     @functools.wraps(original)
     def compute_target_pose(self: Any, prev_ee_pose_at_base: Any, action: torch.Tensor) -> Any:
-        if (not self.config.use_delta or self.config.frame != ONE_ROW_FRAME or action.shape != (1, 6)
-                or action.dtype != torch.float32 or prev_ee_pose_at_base.raw_pose.dtype != torch.float32 or self.scene.gpu_sim_enabled):
+        if (not self.config.use_delta or self.config.frame != ONE_ROW_FRAME or self.scene.gpu_sim_enabled
+                or not ops.numpy_rows((1, 6), action) or not ops.numpy_rows((1, 7), prev_ee_pose_at_base.raw_pose)):
             return original(self, prev_ee_pose_at_base, action)
         matrix = ee_pose.euler_angles_to_matrix(action[:, 3:6], "XYZ")  # sin, cos and matrix products: torch's
         delta_quat = ops.np_matrix_to_quaternion(matrix.reshape(1, 9).numpy())

@@ -46,8 +46,13 @@ _NP_M_OFF_SIGN = np.array([-1, -1, -1, 1, 1, 1], dtype=np.float32)
 _NP_M_ROWS = np.array([[0, 1, 2, 3], [1, 0, 4, 5], [2, 4, 0, 6], [3, 5, 6, 0]])
 # the quaternion product's and inverse's tables for the NumPy kernels (float32: float64 would promote)
 _NP_B_INDEX, _NP_SIGN = _B_INDEX.numpy(), _SIGN.numpy().astype(np.float32)
-NP_CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0], dtype=np.float32)  # q * this: `quaternion_invert`
+NP_CONJUGATE = _CONJUGATE.numpy().astype(np.float32)  # q * this: `quaternion_invert`
 _NP_FLOOR = np.float32(0.1)  # ManiSkill's torch.tensor(0.1): float32
+
+
+def numpy_rows(shape: tuple[int, ...], *tensors: torch.Tensor) -> bool:
+    """Whether the NumPy kernels below apply: every tensor a float32 CPU tensor of `shape`."""
+    return all(t.shape == shape and t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors)
 
 
 def np_quaternion_raw_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -139,7 +144,7 @@ def matrix_to_quaternion_one_row(original: Original) -> Original:
 
     @functools.wraps(original)
     def matrix_to_quaternion(matrix: torch.Tensor) -> torch.Tensor:
-        if matrix.shape != (1, 3, 3) or matrix.dtype != torch.float32 or matrix.device.type != "cpu":
+        if not numpy_rows((1, 3, 3), matrix):
             return original(matrix)
         return torch.from_numpy(np_matrix_to_quaternion(matrix.reshape(1, 9).numpy()))
 
