@@ -10,7 +10,8 @@ with the paper's eps; episode seeds = the first ones of reported seed 0, csa_lig
 pilot, the alpha chosen at each step and, for the first episode, the estimated noise level sigma_hat
 against the true one ||a_u - a_expert||_2 / sqrt(A) (normalised units) -> `--out` (PNG) + a JSON summary.
 Then one `act` at batch 1 (numpy in, as in a rollout) on states from those episodes: fixed CSA at
-alpha 0.3 vs adaptive, p50 / p90 over `--repeats` interleaved calls.
+alpha 0.3 vs adaptive (and CSA-dagger vs CSA-dagger-adaptive when the student has a forward model),
+p50 / p90 over `--repeats` interleaved calls.
 
 `--probe-check`: on expert-driven states, how well sigma_hat at each candidate probe level tracks the
 true deviation of each pilot's action (correlation and mean ratio); the rule's PROBE_ALPHA is the
@@ -109,16 +110,21 @@ def plot(traces: dict, path: str, env: str) -> None:
 
 
 def latency(adaptive: AdaptiveCSACopilot, csa: CSACopilot, states: list, repeats: int) -> dict:
-    """p50 / p90 (ms) of one act at batch 1 on recorded (state, user action) pairs, the two copilots interleaved."""
+    """p50 / p90 (ms) of one act at batch 1 on recorded (state, user action) pairs, the copilots interleaved:
+    CSA at alpha 0.3 and the adaptive one at its rule alone, and their CSA-dagger forms when the student has a forward model."""
     pairs = [(s[i:i + 1], u[i:i + 1]) for s, u in states for i in range(len(s))]
     rng = np.random.default_rng(0)
     picks = rng.integers(len(pairs), size=repeats + 50)
-    times: dict[str, list[float]] = {"csa@0.3": [], "csa-adaptive@1": []}
+    copilots = {"csa@0.3": (csa, 0.3), "csa-adaptive@1": (adaptive, 1.0)}
+    if csa.forward_model is not None:
+        dagger = csa.with_dagger(True)
+        copilots.update({"csa-dagger@0.3": (dagger, 0.3), "csa-dagger-adaptive@1": (AdaptiveCSACopilot(dagger, adaptive.rule), 1.0)})
+    times: dict[str, list[float]] = {key: [] for key in copilots}
     for n, p in enumerate(picks):
         s, u = pairs[p]
-        for key, fn in (("csa@0.3", lambda: csa.act(s, u, 0.3)), ("csa-adaptive@1", lambda: adaptive.act(s, u, 1.0))):
+        for key, (copilot, alpha) in copilots.items():
             t0 = time.perf_counter()
-            fn()
+            copilot.act(s, u, alpha)
             if n >= 50:
                 times[key].append((time.perf_counter() - t0) * 1e3)
     return {k: {"p50_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90))} for k, v in times.items()}

@@ -118,10 +118,40 @@ def test_a_constant_rule_is_the_fixed_csa_copilot(csa, dagger, constant):
 def test_nfe_counts_the_probe_and_the_assisting_call(csa):
     plain, dagger = AdaptiveCSACopilot(csa[False]), AdaptiveCSACopilot(csa[True])
     assert (plain.nfe(0.0), plain.nfe(0.5), plain.extra_calls(0.5)) == (0, 2, 0)
-    assert (dagger.nfe(0.5), dagger.extra_calls(0.5)) == (2, 2)
+    assert (dagger.nfe(0.5), dagger.extra_calls(0.5), dagger.extra_calls(0.0)) == (2, 1, 0)  # the forward model once per act
     assert (plain.name, dagger.name) == (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE)
     s, a = batch(3)
     np.testing.assert_array_equal(plain.act(s, a, 0.0), a)  # alpha 0: the user's action, as every copilot
+
+
+@pytest.mark.parametrize("scripted", [True, False])
+def test_a_given_intent_is_the_intent_the_call_would_compute(ckpts, scripted):
+    """CSA-dagger at any alpha with the intent computed once beforehand is CSA-dagger, bit for bit."""
+    dagger = CSACopilot.from_checkpoint(ckpts["student"], dagger=True, scripted=scripted)
+    s, a = (torch.from_numpy(x) for x in batch(16, seed=3))
+    intent = dagger.intent(s, a)
+    assert intent.shape == (16, 8) and CSACopilot.from_checkpoint(ckpts["student"]).intent(s, a) is None
+    for alpha in (0.1, 0.4, 1.0):
+        assert torch.equal(dagger.act_given_intent(s, a, alpha, intent), dagger._act(s, a, alpha))
+        assert torch.equal(dagger.act_given_intent(s[:1], a[:1], alpha, dagger.intent(s[:1], a[:1])), dagger._act(s[:1], a[:1], alpha))
+        # rows of a batch's intent: the same up to the matrix kernels' batch-size rounding
+        torch.testing.assert_close(dagger.act_given_intent(s[:5], a[:5], alpha, intent[:5]), dagger._act(s[:5], a[:5], alpha), atol=1e-6, rtol=0)
+
+
+def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, monkeypatch):
+    inner = csa[True].with_dagger(True)
+    copilot = AdaptiveCSACopilot(inner)
+    s, a = batch(32, seed=4)
+    reference = copilot.act(s[:1], a[:1], 1.0)
+    calls = {"intent": 0, "act": 0}
+    intent, act = inner.intent, inner._act
+    monkeypatch.setattr(inner, "intent", lambda *x: calls.__setitem__("intent", calls["intent"] + 1) or intent(*x))
+    monkeypatch.setattr(inner, "_act", lambda *x: calls.__setitem__("act", calls["act"] + 1) or act(*x))  # would rerun it
+    out = copilot.act(s, a, 1.0)
+    assert calls == {"intent": 1, "act": 0} and len(torch.unique(copilot.last_choice.alpha)) > 1
+    np.testing.assert_array_equal(copilot.act(s[:1], a[:1], 1.0), reference)  # batch 1: the same bits as before
+    for i, alpha in enumerate(copilot.last_choice.alpha.tolist()):  # and every row is CSA-dagger at its alpha
+        np.testing.assert_allclose(out[i], csa[True].act(s[i], a[i], alpha), atol=1e-6)
 
 
 @pytest.mark.parametrize("kwargs, match", [

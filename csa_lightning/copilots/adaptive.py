@@ -26,7 +26,7 @@ grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.const
 (alpha_min == alpha_max == c) skips the probe and is exactly `CSACopilot` at alpha min(c, alpha).
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
-1; CSA-dagger: the forward model once per student call, `extra_calls`). Rows whose level is 0 get
+1; CSA-dagger: the forward model once per act, its intent shared by both calls, `extra_calls`). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
 """
@@ -175,35 +175,41 @@ class AdaptiveCSACopilot(Copilot):
         """From a ConsistencyStudent checkpoint alone, as `CSACopilot.from_checkpoint`."""
         return cls(CSACopilot.from_checkpoint(path, dagger=dagger, device=device, scripted=scripted), rule)
 
-    def choose_alpha(self, state: Tensor, user_action: Tensor, cap: float) -> AlphaChoice:
-        """The per-row alpha for validated float32 [B, S], [B, A] tensors (one probe call; none for a constant rule)."""
+    def choose_alpha(self, state: Tensor, user_action: Tensor, cap: float, intent: Tensor | None = None) -> AlphaChoice:
+        """The per-row alpha for validated float32 [B, S], [B, A] tensors (one probe call; none for a constant rule).
+        `intent`: CSA-dagger's `csa.intent(state, user_action)` when the caller has it (else computed here)."""
         rule = self.rule
         if rule.is_constant:
             alpha = torch.full((user_action.shape[0],), min(rule.alpha_min, cap), dtype=torch.float64, device=user_action.device)
             return AlphaChoice(alpha, None, None)
-        probe = self.csa._act(state, user_action, rule.probe_alpha)
+        if intent is None:
+            intent = self.csa.intent(state, user_action)
+        probe = self.csa.act_given_intent(state, user_action, rule.probe_alpha, intent)
         sigma_hat = ((user_action - probe) * self._scale).norm(dim=-1)  # `noise_level` of the normalised actions
         return AlphaChoice(level_alpha(sigma_hat, self._thresholds, self._levels, cap), sigma_hat, probe)
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
-        choice = self.last_choice = self.choose_alpha(state, user_action, alpha)
+        # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call
+        intent = None if self.rule.is_constant else self.csa.intent(state, user_action)
+        choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
-            return self._at(state, user_action, levels[0], probe)
+            return self._at(state, user_action, levels[0], probe, intent)
         out = user_action.clone()
         for level in levels:
             rows = alphas == level
-            out[rows] = self._at(state[rows], user_action[rows], level, probe[rows] if probe is not None else None)
+            out[rows] = self._at(state[rows], user_action[rows], level, probe[rows] if probe is not None else None,
+                                 intent[rows] if intent is not None else None)
         return out
 
-    def _at(self, state: Tensor, user_action: Tensor, alpha: float, probe: Tensor | None) -> Tensor:
+    def _at(self, state: Tensor, user_action: Tensor, alpha: float, probe: Tensor | None, intent: Tensor | None) -> Tensor:
         """CSA at one alpha; alpha 0 is a_u itself (as `Copilot.act`), the probe level reuses the probe."""
         if alpha == 0.0:
             return user_action
         if probe is not None and alpha == self.rule.probe_alpha:
             return probe
-        return self.csa._act(state, user_action, alpha)
+        return self.csa.act_given_intent(state, user_action, alpha, intent)
 
     def nfe(self, alpha: float) -> int:
         """Student calls per act (at most): the probe and the call at the chosen level; 1 for a constant rule."""
@@ -212,8 +218,8 @@ class AdaptiveCSACopilot(Copilot):
         return 1 if self.rule.is_constant else 2
 
     def extra_calls(self, alpha: float) -> int:
-        """CSA-dagger's forward model, once per student call."""
-        return self.nfe(alpha) if self.csa.dagger else 0
+        """CSA-dagger's forward model: once per act, shared by the probe and the chosen level's call."""
+        return int(self.csa.dagger and self.nfe(alpha) > 0)
 
 
 __all__ = ["GAIN", "GRID_LEVELS", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",

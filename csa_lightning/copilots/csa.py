@@ -79,6 +79,7 @@ class CSACopilot(Copilot):
         self._folded: FoldedCSA | None = None
         self._graph: object = _UNCOMPILED  # the TorchScript graph of FoldedCSA.step, None if tracing failed (eager fallback)
         self._constants_graph: torch.jit.ScriptModule | None = None  # FoldedCSA.constants traced: a new alpha costs ~1 step
+        self._intent_graphs: object = _UNCOMPILED  # (FoldedCSA.intent, FoldedCSA.step_given) traced, for `act_given_intent`
 
     @classmethod
     def from_checkpoint(
@@ -158,10 +159,59 @@ class CSACopilot(Copilot):
             return graph(state, user_action, *self._sigmas.get(alpha, self.step_constants))
         return self._eager(state, user_action, self._sigmas.get(alpha, self._sigma_entry)[0])
 
-    def _eager(self, state: Tensor, user_action: Tensor, sigma: Tensor) -> Tensor:
+    def intent(self, state: Tensor, user_action: Tensor) -> Tensor | None:
+        """CSA-dagger's d = direction(s, Phi(s, a_u)) for validated float32 [B, S], [B, A] tensors (None
+        for CSA): what `act_given_intent` takes, so that calls at several alphas on the same inputs (the
+        adaptive copilot's probe and chosen level) run the forward model once."""
+        if not self.dagger:
+            return None
+        graphs = self._given_intent_graphs()
+        if graphs is not None:
+            return graphs[0](state, user_action)
+        return self.normalizer.direction(state, self.forward_model(state, user_action))
+
+    def act_given_intent(self, state: Tensor, user_action: Tensor, alpha: float, intent: Tensor | None) -> Tensor:
+        """`_act` with the intent from `intent(state, user_action)` (rows may be a subset, indexed alike)."""
+        if intent is None:
+            return self._act(state, user_action, alpha)
+        graphs = self._given_intent_graphs()
+        if graphs is not None:
+            return graphs[1](state, user_action, intent, *self._sigmas.get(alpha, self.step_constants))
+        return self._eager(state, user_action, self._sigmas.get(alpha, self._sigma_entry)[0], intent)
+
+    def _given_intent_graphs(self) -> tuple[torch.jit.ScriptModule, torch.jit.ScriptModule] | None:
+        """The traced (intent, step_given) pair, when `_act` runs a graph; None: the eager path."""
+        graphs = self._intent_graphs
+        if graphs is _UNCOMPILED:
+            graphs = self._intent_graphs = self._compile_given_intent() if self.scripted and self._step() is not None else None
+        return graphs  # type: ignore[return-value]
+
+    def _compile_given_intent(self) -> tuple[torch.jit.ScriptModule, torch.jit.ScriptModule] | None:
+        """Trace `FoldedCSA.intent` and `FoldedCSA.step_given`; kept only if together they give `_step`'s
+        graph exactly (else None, and `act_given_intent` runs `_eager`)."""
+        try:
+            with warnings.catch_warnings(), torch.no_grad():
+                warnings.simplefilter("ignore")
+                folded = self.folded()
+                s = torch.zeros(1, self.state_dim, device=self.device)
+                a = torch.zeros(1, self.action_dim, device=self.device)
+                intent = torch.jit.freeze(torch.jit.trace(_Intent(folded).eval(), (s, a), check_trace=False))
+                given = torch.jit.freeze(torch.jit.trace(_StepGiven(folded).eval(), (s, a, folded.intent(s, a), *self.step_constants(0.5)), check_trace=False))
+                g = torch.Generator(device="cpu").manual_seed(0)
+                s2 = torch.randn(3, self.state_dim, generator=g).to(self.device)
+                a2 = torch.rand(3, self.action_dim, generator=g).to(self.device) * 2 - 1
+                constants = self.step_constants(0.25)
+                if not torch.equal(given(s2, a2, intent(s2, a2), *constants), self._step()(s2, a2, *constants)):  # type: ignore[operator]
+                    return None
+            return intent, given
+        except Exception:  # pragma: no cover - depends on the torch build
+            return None
+
+    def _eager(self, state: Tensor, user_action: Tensor, sigma: Tensor, intent: Tensor | None = None) -> Tensor:
         """f(a_u, sigma, s[, d]) in raw units on the live modules; `sigma` is a [1] tensor (one noise level for the batch)."""
         n = self.normalizer
-        intent = n.direction(state, self.forward_model(state, user_action)) if self.dagger else None
+        if self.dagger and intent is None:
+            intent = n.direction(state, self.forward_model(state, user_action))
         action = self.student(n.normalize_action(user_action), sigma.expand(state.shape[0]), n.normalize_state(state), intent)
         return n.clip_action(n.unnormalize_action(action))
 
@@ -281,9 +331,16 @@ class FoldedCSA(nn.Module):
 
     def step(self, state: Tensor, user_action: Tensor, w_action_t: Tensor, b_action: Tensor, cond_bias: Tensor, w_out_t: Tensor, b_out: Tensor, c_skip: Tensor) -> Tensor:
         """The per-call work: the student's MLP on raw inputs, then the clip (22 ops for CSA at 3 layers)."""
+        intent = self.intent(state, user_action) if self.dagger else None
+        return self.step_given(state, user_action, intent, w_action_t, b_action, cond_bias, w_out_t, b_out, c_skip)
+
+    def step_given(self, state: Tensor, user_action: Tensor, intent: Tensor | None, w_action_t: Tensor, b_action: Tensor, cond_bias: Tensor,
+                   w_out_t: Tensor, b_out: Tensor, c_skip: Tensor) -> Tensor:
+        """`step` with CSA-dagger's intent computed by the caller (`intent`), so that calls at several
+        alphas on the same (s, a_u) run the forward model once; the same ops in the same order."""
         cond = torch.addmm(cond_bias, state, self.w_state_t)
-        if self.dagger:
-            cond = torch.addmm(cond, self.intent(state, user_action), self.w_intent_t)
+        if intent is not None:
+            cond = torch.addmm(cond, intent, self.w_intent_t)
         h = torch.addmm(b_action, user_action, w_action_t)
         for block in self.blocks:
             h = h + block(h + cond)
@@ -351,6 +408,29 @@ class _Constants(nn.Module):
 
     def forward(self, sigma: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         return self.folded.constants(sigma)
+
+
+class _Intent(nn.Module):
+    """`FoldedCSA.intent` as a module's forward (traced for `CSACopilot.intent`)."""
+
+    def __init__(self, folded: FoldedCSA) -> None:
+        super().__init__()
+        self.folded = folded
+
+    def forward(self, state: Tensor, user_action: Tensor) -> Tensor:
+        return self.folded.intent(state, user_action)
+
+
+class _StepGiven(nn.Module):
+    """`FoldedCSA.step_given` as a module's forward (traced for `CSACopilot.act_given_intent`)."""
+
+    def __init__(self, folded: FoldedCSA) -> None:
+        super().__init__()
+        self.folded = folded
+
+    def forward(self, state: Tensor, user_action: Tensor, intent: Tensor, w_action_t: Tensor, b_action: Tensor, cond_bias: Tensor,
+                w_out_t: Tensor, b_out: Tensor, c_skip: Tensor) -> Tensor:
+        return self.folded.step_given(state, user_action, intent, w_action_t, b_action, cond_bias, w_out_t, b_out, c_skip)
 
 
 class _Step(nn.Module):
