@@ -26,9 +26,11 @@ returns (the same operations on the same elements, or work whose result is not u
 * The Panda's grasp test ``is_grasping`` is the AND of "each finger pushes with at least
   ``min_force``" and an angle condition. The finger forces come from one pass over PhysX's contacts
   instead of one per finger, matching rigid bodies instead of reading each contact's entities, a
-  finger without contact gets its zero force without the impulse sum; when a finger's force is
-  below ``min_force`` on every row the test is False and stops there (every step before the
-  grasp); the angles read one column of each finger's rotation instead of a 4x4 matrix.
+  finger without contact gets its zero force without the impulse sum, and a contact's point
+  impulses are added in their order without building an array (``np.sum`` of a list); when a
+  finger's force is below ``min_force`` the test is False and stops there (every step before the
+  grasp); the angles read one column of each finger's rotation instead of a 4x4 matrix, the two
+  fingers as the two rows of one batch of the same per-row ops.
 * A CPU link / actor pose read (``Pose.create`` of one ``sapien.Pose``) makes one float32 copy of
   p and q instead of two tensors and a stack.
 * `step_context` runs the env's construction, resets and steps under ``torch.inference_mode()``,
@@ -95,19 +97,20 @@ def _grasp_test_after_force(original: Callable[..., torch.Tensor]) -> Callable[.
 
     @functools.wraps(original)
     def is_grasping_or_not_touching(self: Any, object: Any, min_force: float = 0.5, max_angle: float = 85) -> torch.Tensor:
-        if self.scene.gpu_sim_enabled:
+        if self.scene.gpu_sim_enabled or self.scene.num_envs != 1:
             return original(self, object, min_force, max_angle)
-        forces = _pairwise_contact_forces(self.scene, (self.finger1_link, self.finger2_link), object)
-        pushing = (torch.linalg.norm(forces[0], axis=1) >= min_force) & (torch.linalg.norm(forces[1], axis=1) >= min_force)
-        if not bool(pushing.any()):  # ManiSkill's lflag or rflag is False on every row
+        # the two fingers as the two rows of one batch: every op below is per row (norms, products, arccos)
+        forces = torch.cat(_pairwise_contact_forces(self.scene, (self.finger1_link, self.finger2_link), object))
+        strong = torch.linalg.norm(forces, axis=1) >= min_force
+        pushing = strong[0:1] & strong[1:2]
+        if not bool(pushing[0]):  # ManiSkill's lflag or rflag is False
             return pushing
         # ManiSkill's test from here on, with the 4x4 matrices of the finger poses reduced to the
-        # one column it reads ("direction to open the gripper"), computed by the same operations
-        ldirection = ops.y_axis(self.finger1_link.pose.q)
-        rdirection = -ops.y_axis(self.finger2_link.pose.q)
-        langle = common.compute_angle_between(ldirection, forces[0])
-        rangle = common.compute_angle_between(rdirection, forces[1])
-        return pushing & (torch.rad2deg(langle) <= max_angle) & (torch.rad2deg(rangle) <= max_angle)
+        # one column it reads ("direction to open the gripper"), computed by the same operations;
+        # the right finger's direction negated (times -1: the same bits as ManiSkill's unary minus)
+        directions = ops.y_axis(torch.cat((self.finger1_link.pose.q, self.finger2_link.pose.q))) * _FINGER_SIGNS
+        within = torch.rad2deg(common.compute_angle_between(directions, forces)) <= max_angle
+        return pushing & within[0:1] & within[1:2]
 
     return is_grasping_or_not_touching
 
@@ -115,10 +118,10 @@ def _grasp_test_after_force(original: Callable[..., torch.Tensor]) -> Callable[.
 def _pairwise_contact_forces(scene: Any, links: tuple[Any, ...], other: Any) -> list[torch.Tensor]:
     """``scene.get_pairwise_contact_forces(link, other)`` for each link (CPU), in one pass over
     PhysX's contacts instead of one pass per link, each reading a contact's bodies once: the same
-    contacts in the same order, summed by ManiSkill's own `compute_total_impulse`. ManiSkill matches
+    contacts in the same order, summed as ManiSkill's `compute_total_impulse` sums them
+    (`_total_impulse`), then converted as its ``to_tensor`` converts float64. ManiSkill matches
     a contact's bodies by their entities; a CPU link or actor entity has one rigid body, so its
     component (``_bodies[0]``) is compared instead, which skips two getter calls per contact."""
-    common, sapien_utils = arm.cached_import("mani_skill.utils.common"), arm.cached_import("mani_skill.utils.sapien_utils")
     bodies = [link._bodies[0] for link in links]
     target = other._bodies[0]
     pairs: list[list[tuple[Any, bool]]] = [[] for _ in links]
@@ -133,8 +136,28 @@ def _pairwise_contact_forces(scene: Any, links: tuple[Any, ...], other: Any) -> 
                 if body1 == body:
                     pairs[k].append((contact, False))
     # no contact: ManiSkill's float64 zeros as float32, divided by the timestep, are float32 zeros
-    return [common.to_tensor(sapien_utils.compute_total_impulse(p))[None, :] / scene.px.timestep if p
+    return [torch.from_numpy(_total_impulse(p).astype(np.float32))[None, :] / scene.px.timestep if p
             else torch.zeros((1, 3), dtype=torch.float32) for p in pairs]
+
+
+def _total_impulse(pairs: list[tuple[Any, bool]]) -> np.ndarray:
+    """``sapien_utils.compute_total_impulse``: per contact the sum of its points' impulses in their
+    order (what ``np.sum(list, axis=0)`` computes, without building the array), signed, added to a
+    float64 total. A contact without points adds ``np.sum([])`` = 0.0, which changes nothing (the total
+    starts at +0.0 and round-to-nearest never makes it -0.0)."""
+    total = np.zeros(3)
+    for contact, flag in pairs:
+        points = contact.points
+        if not points:
+            continue
+        impulse = points[0].impulse
+        for point in points[1:]:
+            impulse = impulse + point.impulse
+        total += impulse if flag else -impulse
+    return total
+
+
+_FINGER_SIGNS = torch.tensor([[1.0], [-1.0]])  # left finger's direction, right finger's negated
 
 
 def _pose_product_one_row(original: Callable[..., Any]) -> Callable[..., Any]:
