@@ -1,8 +1,8 @@
-# conf/charger.yaml with longer training (teacher 3x, student 2x, one rollout validation) and a
-# smaller evaluation (alphas 0.1 / 0.2, no DDPM): the charger run reported in the README (~52 min).
+# conf/charger.yaml with longer training (teacher 3x, student 2x, one rollout validation), evaluated
+# at the paper's protocol with the adaptive copilots and without DDPM (issue 14, the training-budget lever).
 # The full CSA chain on ManiSkill 3 PlugCharger-v1 ("charger"; physx_cpu, state obs 46, action 7).
 #   python -m csa_lightning fit --config conf/charger_long.yaml
-#   python -m csa_lightning evaluate --config conf/charger_long.yaml --seeds 10 --episodes_per_seed 30   (the paper's protocol)
+#   python -m csa_lightning evaluate --config conf/charger_long.yaml --workers 2                           (the paper's protocol)
 #   python -m csa_lightning calibrate --config conf/charger_long.yaml                                    (surrogate eps sweep)
 # Stages run in order; a stage whose checkpoint exists is reused when `reuse: true`
 # (`--force teacher,forward` retrains). One seed fixes collection, training and evaluation.
@@ -44,14 +44,14 @@ evaluate:                      # -> results.json / results.md / alpha_sweep.png 
   # calibrated for our scripted expert (DEFAULT_EPS["charger"] in csa_lightning/pilots/__init__.py);
   # the paper's eps (noisy 0.15, laggy 0.60, noised 0.10, slow 0.40) assume its own expert
   pilots: {noisy: 0.10, laggy: 0.67, noised: 0.05, slow: 0.78}
-  copilots: [none, csa, csa-dagger]
+  copilots: [none, csa, csa-dagger, csa-adaptive, csa-dagger-adaptive]   # the adaptive ones at their rule alone (alpha 1)
   # reduced grid for CPU, low because these tasks are millimetre-precise (DEFAULT_ALPHAS in
   # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
   # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50
-  alphas: [0.1, 0.2]
-  seeds: 3                     # the paper: 10 seeds x 30 episodes (`--seeds 10 --episodes_per_seed 30`)
-  episodes_per_seed: 10
-  selection_seeds: 1           # best alpha is picked on these, disjoint from the reported seeds
+  alphas: [0.1, 0.2, 0.3, 0.4]  # conf/charger.yaml's grid (until 15afaa4 this config evaluated 0.1 / 0.2 on 3 x 10)
+  seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
+  episodes_per_seed: 30
+  selection_seeds: 2           # alpha is chosen on 2 x 30 episodes of its own seed stream (csa_lightning.seeds)
   out_dir: "{run_dir}/eval"
 calibrate:                     # python -m csa_lightning calibrate --config conf/charger.yaml
   pilots: [noisy, laggy, noised, slow]
