@@ -197,9 +197,7 @@ class CSACopilot(Copilot):
                 a = torch.zeros(1, self.action_dim, device=self.device)
                 intent = torch.jit.freeze(torch.jit.trace(_Intent(folded).eval(), (s, a), check_trace=False))
                 given = torch.jit.freeze(torch.jit.trace(_StepGiven(folded).eval(), (s, a, folded.intent(s, a), *self.step_constants(0.5)), check_trace=False))
-                g = torch.Generator(device="cpu").manual_seed(0)
-                s2 = torch.randn(3, self.state_dim, generator=g).to(self.device)
-                a2 = torch.rand(3, self.action_dim, generator=g).to(self.device) * 2 - 1
+                s2, a2 = self._check_inputs()
                 constants = self.step_constants(0.25)
                 if not torch.equal(given(s2, a2, intent(s2, a2), *constants), self._step()(s2, a2, *constants)):  # type: ignore[operator]
                     return None
@@ -228,9 +226,7 @@ class CSACopilot(Copilot):
                 s = torch.zeros(1, self.state_dim, device=self.device)
                 a = torch.zeros(1, self.action_dim, device=self.device)
                 graph = torch.jit.freeze(torch.jit.trace(_Step(folded).eval(), (s, a, *self.step_constants(0.5)), check_trace=False))
-                g = torch.Generator(device="cpu").manual_seed(0)
-                s2 = torch.randn(3, self.state_dim, generator=g).to(self.device)
-                a2 = torch.rand(3, self.action_dim, generator=g).to(self.device) * 2 - 1
+                s2, a2 = self._check_inputs()
                 if not torch.allclose(graph(s2, a2, *self.step_constants(0.25)), self._eager(s2, a2, self._sigma_tensor(0.25)), atol=1e-5):
                     self._constants_graph = None
                     return None
@@ -238,6 +234,12 @@ class CSACopilot(Copilot):
         except Exception:  # pragma: no cover - depends on the torch build
             self._constants_graph = None
             return None
+
+    def _check_inputs(self) -> tuple[Tensor, Tensor]:
+        """The fixed batch (3 rows: another batch size than the trace's) a traced graph is checked on."""
+        g = torch.Generator(device="cpu").manual_seed(0)
+        s = torch.randn(3, self.state_dim, generator=g).to(self.device)
+        return s, (torch.rand(3, self.action_dim, generator=g).to(self.device) * 2 - 1)
 
     def nfe(self, alpha: float) -> int:
         return 0 if alpha == 0 else 1
