@@ -206,8 +206,11 @@ class Pipeline:
         t0 = time.perf_counter()
         cli = run_lightning_cli(args)
         # the final weights: a ModelCheckpoint writes last.ckpt only at its own cadence (validation
-        # epochs, every N steps), so the last steps before max_steps would otherwise be lost
-        cli.trainer.save_checkpoint(staging / "checkpoints" / "last.ckpt")
+        # epochs, every N steps), so the last steps before max_steps would otherwise be lost.
+        # weights_only=False saves the full training state (optimiser, loops) so that the stage can
+        # resume; said explicitly, Lightning no longer logs "`weights_only` was not set", which reads
+        # as if a checkpoint were loaded with pickle (loading is always weights_only=True: artefacts)
+        cli.trainer.save_checkpoint(staging / "checkpoints" / "last.ckpt", weights_only=False)
         finish(staging, self.stage_dir(name), digest, args, time.perf_counter() - t0)
         artefact = self.artefact(name)
         if not artefact.is_file():
