@@ -4,7 +4,8 @@
     python bench/protocol.py --config conf/lander.yaml --workers 1 --seeds 2
 
 Runs `evaluate` exactly as `python -m csa_lightning evaluate` does (table mode unless --full_sweep)
-into --out_dir (default: <run_dir>/eval_bench), and reports the wall time with the plan's size.
+into --out_dir (default: <run_dir>/eval_bench), and reports the wall time with the plan's size and
+the units' CPU time per copilot (results.json's `cost`).
 The machine is shared by whatever else runs: say so when you quote a number.
 """
 
@@ -52,6 +53,7 @@ def main() -> None:
         "seeds": len(plan.seeds), "selection_seeds": len(report["selection_seeds"]), "episodes_per_seed": plan.episodes_per_seed,
         "pilots": list(plan.pilots), "copilots": list(plan.copilots), "alphas": list(plan.alphas),
         "work_units": units, "episodes": units * plan.episodes_per_seed, "wall_seconds": round(wall, 1),
+        "cost": report["cost"],  # CPU seconds and env steps, in all and per copilot (where the time went)
         "out_dir": plan.out_dir, "device": device_info("cpu"), "library_versions": library_versions(),
     }, indent=2))
 

@@ -219,6 +219,12 @@ def test_finished_units_are_kept_and_only_new_units_run(tmp_path, checkpoints, m
     fresh = json.loads((tmp_path / "fresh" / "results.json").read_text())
     assert strip_nondeterministic(widened) == strip_nondeterministic(fresh)
     assert widened["cost"]["units"] == fresh["cost"]["units"] > 0 and fresh["cost"]["cpu_seconds"] > 0
+    parts = fresh["cost"]["by_copilot"]  # the per-copilot costs partition the whole, kept units included
+    assert set(parts) == set(widened["cost"]["by_copilot"]) == {"none", "edm-teacher", "ddpm"}
+    for field in ("units", "episodes", "env_steps"):
+        assert sum(p[field] for p in parts.values()) == fresh["cost"][field] == widened["cost"][field]
+    reported = sum(r["length_mean"] * len(r["seeds"]) * r["episodes_per_seed"] for r in fresh["rows"] + fresh["selection_rows"])
+    assert fresh["cost"]["env_steps"] == round(reported)
     assert not (tmp_path / "fresh" / "units").exists()
 
     ran.clear()  # one pilot's new eps (in the task too, as a config gives it) reruns that pilot's units only

@@ -268,17 +268,27 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
             latency[key] = _latency(in_main[row["copilot"]], row["copilot"], row["alpha"], plan.latency_repeats, plan.latency_warmup)
         row["latency_ms_mean"], row["latency_ms_std"] = latency[key]
     report = _report(plan, in_main, names, rows, selection_rows, best, select)
-    report[COST_FIELD] = _cost(all_results)
+    report[COST_FIELD] = _cost([*selection_units, *report_units], all_results)
     write_outputs(plan.out_dir, report)
     return rows
 
 
-def _cost(results: Sequence[RolloutResult]) -> dict[str, Any]:
-    """What the units cost where they ran (kept units included): CPU seconds / N is about the wall
-    time with N workers on N idle cores, whatever else shared the machine meanwhile."""
-    return {"units": len(results), "episodes": int(sum(len(r.seeds) for r in results)),
-            "cpu_seconds": round(sum(r.cpu_seconds for r in results), 1),
-            "wall_seconds": round(sum(r.wall_seconds for r in results), 1),
+def _cost(units: Sequence[Unit], results: Sequence[RolloutResult]) -> dict[str, Any]:
+    """What the units cost where they ran (kept units included), in all and per copilot: CPU seconds / N
+    is about the wall time with N workers on N idle cores, whatever else shared the machine meanwhile.
+    Per env step, because a unit costs what its episodes' lengths add up to (a copilot that lets
+    episodes fail runs them to the time limit)."""
+    def summed(rs: Sequence[RolloutResult]) -> dict[str, Any]:
+        steps = int(sum(int(r.episode_length.sum()) for r in rs))
+        cpu = sum(r.cpu_seconds for r in rs)
+        return {"units": len(rs), "episodes": int(sum(len(r.seeds) for r in rs)), "env_steps": steps,
+                "cpu_seconds": round(cpu, 1), "wall_seconds": round(sum(r.wall_seconds for r in rs), 1),
+                "cpu_ms_per_env_step": round(1e3 * cpu / steps, 3) if steps else None}
+
+    by_copilot: dict[str, list[RolloutResult]] = {}
+    for unit, result in zip(units, results):
+        by_copilot.setdefault(unit.copilot, []).append(result)
+    return {**summed(results), "by_copilot": {name: summed(rs) for name, rs in by_copilot.items()},
             "note": "sums over the work units, each in its own process; cpu_seconds / N ~ wall time with N workers on N idle cores"}
 
 
