@@ -10,6 +10,7 @@ model:
     forward_checkpoint: runs/lander/forward/checkpoints/last.ckpt
     num_levels: 40             # Song et al. 2023 CD: N = 40 (public CSA code: 80)
     target_ema: 0.95           # Song et al. 2023 CD: mu = 0.95 (public CSA code: 0.999, far slower on a CPU budget)
+    target_ema_schedule: fixed # Song et al. 2023; exp_decay: the public CSA code's mu * exp(-step / max_steps)
     loss_weighting: edm        # public code: 1/sigma^2 + 4 (EDM's lambda with sigma_data 0.5)
     state_only_weight: 0.5     # as the teacher (paper eq. 3 gamma)
     deploy_weights: target     # the copilot uses the EMA target network

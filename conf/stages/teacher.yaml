@@ -14,6 +14,7 @@ model:
     p_mean: -1.2
     p_std: 1.6
     state_only_weight: 0.5     # paper eq. 3 gamma (weight of the state-only loss); public code 0.5
+    ema_decay: 0.0             # 0: the student distils the weights as trained; public code / EDM: an EMA at 0.999
     lr: 3.0e-4                 # public code: RAdam 3e-4
     cosine_schedule: true
 data:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
+import math
+
 import torch
 from torch import Tensor
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
@@ -22,6 +24,23 @@ from csa_lightning.modules.teacher import EDMTeacher, build_denoiser, check_stat
 if TYPE_CHECKING:
     from csa_lightning.copilots.csa import CSACopilot
 
+TARGET_EMA_SCHEDULES = ("fixed", "exp_decay")
+
+
+def target_ema_decay(base: float, schedule: str, step: int, total_steps: int) -> float:
+    """The target network's EMA decay mu at optimiser step `step` of `total_steps`.
+
+    "fixed": mu = base at every step (Song et al. 2023, CD: 0.95). "exp_decay": the public CSA code's
+    mu = base * exp(-step / total_steps) (0.999 there): the target averages over ~1 / (1 - mu) steps,
+    ~1000 at first, and follows the student closely at the end (mu = base / e ~ 0.37)."""
+    if schedule not in TARGET_EMA_SCHEDULES:
+        raise ValueError(f"target_ema_schedule must be one of {TARGET_EMA_SCHEDULES}, got {schedule!r}")
+    if schedule == "fixed":
+        return base
+    if total_steps <= 0:
+        raise ValueError(f"target_ema_schedule='exp_decay' needs a finite run (total_steps > 0), got {total_steps}")
+    return base * math.exp(-min(step, total_steps) / total_steps)
+
 
 class ConsistencyStudent(TransitionModule):
     checkpoint_kind = "consistency_student"
@@ -33,6 +52,7 @@ class ConsistencyStudent(TransitionModule):
         forward_checkpoint: str | None = None,  # needed for CSA-dagger (dagger=True) at inference
         num_levels: int = 40,  # Song et al. 2023 CD (ImageNet/LSUN): N = 40; public CSA code 80 (slower to propagate)
         target_ema: float = 0.95,  # Song et al. 2023 CD: mu = 0.95; public CSA code 0.999 (needs far longer training)
+        target_ema_schedule: str = "fixed",  # "fixed" (Song et al. 2023); "exp_decay": the public code's mu * exp(-step / total)
         loss_weighting: str = "edm",  # public code: 1/sigma^2 + 4 = EDM's lambda(sigma) with sigma_data 0.5
         state_only_weight: float = 0.5,  # paper eq. 3's gamma, as the teacher
         deploy_weights: str = "target",  # which weights the copilot uses: the EMA target or the online student
@@ -56,6 +76,9 @@ class ConsistencyStudent(TransitionModule):
         super().__init__(meta["state_dim"], meta["action_dim"], normalizer.stats(), action_low, action_high)
         if loss_weighting not in ("edm", "uniform"):
             raise ValueError(f"loss_weighting must be 'edm' or 'uniform', got {loss_weighting!r}")
+        if not 0.0 <= target_ema < 1.0:
+            raise ValueError(f"target_ema must be in [0, 1), got {target_ema}")
+        target_ema_decay(target_ema, target_ema_schedule, 0, 1)  # checks the schedule's name
         if deploy_weights not in ("target", "online"):
             raise ValueError(f"deploy_weights must be 'target' or 'online', got {deploy_weights!r}")
         state_only_weight = renamed_argument(state_only_weight, cond_mixture_gamma, "cond_mixture_gamma", "state_only_weight")
@@ -130,6 +153,11 @@ class ConsistencyStudent(TransitionModule):
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         # after the optimiser step: every DDP rank holds the same student, so the same target
+        if self.hparams.target_ema_schedule != "fixed":
+            total = self.trainer.estimated_stepping_batches  # inf without max_steps / max_epochs: refused
+            decay = target_ema_decay(self.hparams.target_ema, self.hparams.target_ema_schedule, self.global_step, int(total) if math.isfinite(total) else 0)
+            self.target.multi_avg_fn = get_ema_multi_avg_fn(decay)
+            self.log("charts/target_ema", decay, batch_size=1)
         self.target.update_parameters(self.student)
 
     def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> None:

@@ -13,6 +13,7 @@ from typing import Any, Mapping, Sequence
 
 import torch
 from torch import Tensor
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from csa_lightning.diffusion import edm
 from csa_lightning.modules.base import TransitionModule, load_checkpoint, renamed_argument, substate
@@ -46,6 +47,7 @@ class EDMTeacher(TransitionModule):
         p_std: float = 1.6,
         num_levels: int = 80,  # grid size when sigma_sampling == "grid" (public code N = 80)
         state_only_weight: float = 0.5,  # paper eq. 3's gamma: weight of the state-only loss; public code 0.5
+        ema_decay: float = 0.0,  # 0: the denoiser as trained; > 0: an EMA of its weights is the teacher (public code, EDM: 0.999)
         lr: float = 3e-4,  # public code: RAdam 3e-4
         weight_decay: float = 0.0,
         cosine_schedule: bool = True,
@@ -60,11 +62,25 @@ class EDMTeacher(TransitionModule):
             raise ValueError(f"sigma_sampling must be 'lognormal' or 'grid', got {sigma_sampling!r}")
         state_only_weight = renamed_argument(state_only_weight, cond_mixture_gamma, "cond_mixture_gamma", "state_only_weight")
         check_state_only_weight(state_only_weight)
+        if not 0.0 <= ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1) (0: no EMA; public code 0.999), got {ema_decay}")
         self.save_hyperparameters(ignore=["cond_mixture_gamma"])
         self.denoiser = Preconditioned(
             ConditionalDenoiserMLP(action_dim, state_dim, hidden_dim, num_layers), False, sigma_min, sigma_data
         )
         self.loss_weight = LossWeightNet()
+        self.denoiser_ema: AveragedModel | None = None
+        if ema_decay > 0:
+            self.denoiser_ema = AveragedModel(self.denoiser, multi_avg_fn=get_ema_multi_avg_fn(ema_decay), use_buffers=True)
+            self.denoiser_ema.requires_grad_(False)
+
+    def deployed(self) -> Preconditioned:
+        """The weights the student distils and the teacher copilot runs: the EMA when there is one."""
+        return self.denoiser if self.denoiser_ema is None else self.denoiser_ema.module
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        if self.denoiser_ema is not None:  # after the optimiser step, as the student's target network
+            self.denoiser_ema.update_parameters(self.denoiser)
 
     # --- the model ----------------------------------------------------------------------------
     def conditions(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
@@ -82,9 +98,12 @@ class EDMTeacher(TransitionModule):
     def intent_mask(self, n: int) -> Tensor:
         return intent_mask(n, self.hparams.state_only_weight, self.device)
 
-    def weighted_loss(self, action: Tensor, state: Tensor, intent: Tensor | None, sigma: Tensor, noise: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Per-sample (uncertainty-weighted loss, plain mse)."""
-        denoised = self.denoiser(action + edm.append_dims(sigma, action.ndim) * noise, sigma, state, intent, mask)
+    def weighted_loss(
+        self, action: Tensor, state: Tensor, intent: Tensor | None, sigma: Tensor, noise: Tensor, mask: Tensor | None,
+        denoiser: torch.nn.Module | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Per-sample (uncertainty-weighted loss, plain mse) of `denoiser` (default: the one being trained)."""
+        denoised = (self.denoiser if denoiser is None else denoiser)(action + edm.append_dims(sigma, action.ndim) * noise, sigma, state, intent, mask)
         mse = (denoised - action).pow(2).mean(-1)
         u = self.loss_weight(sigma)
         return torch.exp(-u) * mse + u, mse
@@ -120,17 +139,18 @@ class EDMTeacher(TransitionModule):
         bs = action.shape[0]
         generator = torch.Generator(device=self.device).manual_seed(batch_idx)
         noise = torch.randn(action.shape, generator=generator, device=self.device)
+        deployed = self.deployed()  # what the student will distil
         for s in self.hparams.val_sigmas:
             sigma = action.new_full((bs,), float(s))
-            _, mse = self.weighted_loss(action, state, intent, sigma, noise, None)
+            _, mse = self.weighted_loss(action, state, intent, sigma, noise, None, deployed)
             self.log(f"val/denoise_mse_sigma_{s:g}", mse.mean(), batch_size=bs, sync_dist=True)
-        per_sample, _ = self.weighted_loss(action, state, intent, self.sample_sigma(bs), noise, self.intent_mask(bs))
+        per_sample, _ = self.weighted_loss(action, state, intent, self.sample_sigma(bs), noise, self.intent_mask(bs), deployed)
         self.log("val/loss", per_sample.mean(), batch_size=bs, prog_bar=True, sync_dist=True)
         if batch_idx == 0:  # multi-step Heun sampling from pure noise: does the teacher reproduce expert actions?
             sigmas = torch.cat([self.grid(self.hparams.val_sample_steps), action.new_zeros(1)])
             start = noise * self.hparams.sigma_max
             for name, given in (("joint", intent), ("cond", None)):  # metric names: the paper's L_joint / L_cond
-                sample = edm.heun_sample(lambda x, s: self.denoiser(x, s, state, given), start, sigmas)
+                sample = edm.heun_sample(lambda x, s: deployed(x, s, state, given), start, sigmas)
                 self.log(f"val/heun_sample_mse_{name}", (sample - action).pow(2).mean(), batch_size=bs, sync_dist=True)
 
     def on_validation_epoch_end(self) -> None:
@@ -148,6 +168,7 @@ class EDMTeacher(TransitionModule):
         meta = super().csa_metadata()
         hp = self.hparams
         meta["denoiser"] = denoiser_config(hp)
+        meta["teacher_weights"] = "online" if self.denoiser_ema is None else "ema"
         return meta
 
     @classmethod
@@ -156,7 +177,8 @@ class EDMTeacher(TransitionModule):
         checkpoint = load_checkpoint(path, cls.checkpoint_kind)
         meta = checkpoint["csa"]
         denoiser = build_denoiser(meta["denoiser"], boundary_condition=False)
-        denoiser.load_state_dict(substate(checkpoint["state_dict"], "denoiser."))
+        prefix = "denoiser_ema.module." if meta.get("teacher_weights") == "ema" else "denoiser."  # before it: online only
+        denoiser.load_state_dict(substate(checkpoint["state_dict"], prefix))
         normalizer = Normalizer(meta["state_dim"], meta["action_dim"])
         normalizer.load_state_dict(substate(checkpoint["state_dict"], "normalizer."))
         return denoiser, normalizer, meta
