@@ -8,9 +8,8 @@ where f_target is an EMA of the student (no gradient). Boundary scalings make f(
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
-
 import math
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import torch
 from torch import Tensor
