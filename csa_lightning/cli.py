@@ -178,6 +178,19 @@ def _copilot_alphas(values: list[str] | None) -> dict[str, list[float]] | None:
     return out
 
 
+def _adaptive_rule(value: str | None) -> dict[str, float] | None:
+    """"alpha_min=0.1,gain=0.5" -> {"alpha_min": 0.1, "gain": 0.5} (grid_levels an integer); AdaptiveRule checks the names."""
+    if not value:
+        return None
+    out: dict[str, float] = {}
+    for item in value.split(","):
+        name, sep, number = item.partition("=")
+        if not sep or not name or not number:
+            raise SystemExit(f"--adaptive_rule takes NAME=V[,NAME=V...], e.g. alpha_min=0.1; got {value!r}")
+        out[name] = int(number) if name == "grid_levels" and number.isdigit() else _float(number)
+    return out
+
+
 def _evaluate(args: Sequence[str]) -> None:
     from csa_lightning.pipeline import Pipeline
 
@@ -188,6 +201,9 @@ def _evaluate(args: Sequence[str]) -> None:
     p.add_argument("--copilot_alphas", action="append", default=None, metavar="COPILOT=A,B",
                    help="a copilot's own alphas instead of --alphas (repeatable), e.g. csa-adaptive=1.0 "
                         "(the default for the adaptive copilots: their rule alone)")
+    p.add_argument("--adaptive_rule", default=None, metavar="NAME=V,...",
+                   help="overrides of the adaptive copilots' constants (AdaptiveRule), e.g. alpha_min=0.1,gain=0.5; "
+                        "default: the method's own, fixed once (copilots/adaptive.py)")
     p.add_argument("--seeds", type=int, default=None, help="number of reported seeds (the paper: 10)")
     p.add_argument("--selection_seeds", type=int, default=None, help="number of alpha-selection seeds (default 2)")
     p.add_argument("--episodes_per_seed", type=int, default=None, help="episodes per seed (the paper: 30)")
@@ -211,6 +227,7 @@ def _evaluate(args: Sequence[str]) -> None:
         "pilot_names": _csv(ns.pilots),
         "alphas": _csv(ns.alphas, _float),
         "copilot_alphas": _copilot_alphas(ns.copilot_alphas),
+        "adaptive_rule": _adaptive_rule(ns.adaptive_rule),
         "seeds": ns.seeds,
         "selection_seeds": ns.selection_seeds,
         "episodes_per_seed": ns.episodes_per_seed,

@@ -187,3 +187,61 @@ def test_adaptive_copilot_runs_in_evaluate(tmp_path, ckpts):
     report = json.loads((tmp_path / "results.json").read_text())
     assert report["copilots"][CSA_ADAPTIVE]["class"] == "AdaptiveCSACopilot"
     assert CSA_ADAPTIVE in report["best_alpha"]["noisy"]
+
+
+def test_an_evaluation_runs_the_rule_it_is_given_and_keys_its_units_on_it(tmp_path, ckpts):
+    """`evaluate.adaptive_rule` reaches the adaptive copilots: a constant rule is CSA at that alpha, episode
+    for episode; results.json records the rule; changing it reruns the adaptive units and keeps the others."""
+    from csa_lightning.evaluation import protocol
+    from csa_lightning.evaluation.unit_store import UnitStore
+
+    def plan(rule):
+        return EvaluationPlan(
+            task=Task("lander", {"max_episode_steps": 40}, "heuristic"), out_dir=str(tmp_path), pilots={"noisy": 0.3},
+            copilots=("none", "csa", CSA_ADAPTIVE), alphas=(0.3,), seeds=(0,), selection_seeds=(), episodes_per_seed=3,
+            checkpoints={"student": ckpts["student"]}, adaptive_rule=rule, latency_repeats=2, latency_warmup=1)
+
+    constant = plan({"alpha_min": 0.3, "alpha_max": 0.3})
+    rows = {r["copilot"]: r for r in evaluate(constant, progress=False)}
+    assert rows[CSA_ADAPTIVE]["action_deviation_mean"] > 0
+    for key in ("action_deviation_mean", "success_episodes", "crash_episodes", "length_mean"):
+        assert rows[CSA_ADAPTIVE][key] == rows["csa"][key]
+    report = json.loads((tmp_path / "results.json").read_text())
+    assert report["copilots"][CSA_ADAPTIVE]["rule"] == {**AdaptiveRule().to_dict(), "alpha_min": 0.3, "alpha_max": 0.3}
+    assert f"{CSA_ADAPTIVE}: alpha per step by the rule probe_alpha 0.4" in (tmp_path / "results.md").read_text()
+
+    ran = []
+    real = protocol.UnitRunner.run
+    def counting(self, unit):
+        ran.append(unit.copilot)
+        return real(self, unit)
+    other = plan({"alpha_min": 0.1})
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(protocol.UnitRunner, "run", counting)
+        evaluate(other, progress=False)
+    assert ran == [CSA_ADAPTIVE]
+    unit = protocol.Unit("noisy", "csa", 0.3, "report", 0)
+    assert UnitStore(other).key(unit) == UnitStore(constant).key(unit)
+
+
+@pytest.mark.parametrize("rule, match", [
+    ({"gian": 0.5}, r"unknown constant\(s\) \['gian'\]; known: \['probe_alpha', 'gain'"),
+    ({"alpha_min": 1.5}, "alpha_min must be a number in"),
+    (0.5, "adaptive_rule must map AdaptiveRule constants"),
+])
+def test_a_bad_adaptive_rule_is_refused_when_the_plan_is_made(rule, match):
+    with pytest.raises(ValueError, match=match):
+        EvaluationPlan(task=Task("lander", {}, "heuristic"), out_dir="unused", adaptive_rule=rule)
+
+
+def test_the_rule_is_set_from_a_config_or_the_command_line():
+    from csa_lightning.cli import _adaptive_rule
+    from csa_lightning.evaluation.plan import plan_from_settings
+
+    assert _adaptive_rule("alpha_min=0.1,grid_levels=10") == {"alpha_min": 0.1, "grid_levels": 10}
+    with pytest.raises(SystemExit, match="NAME=V"):
+        _adaptive_rule("alpha_min")
+    task = Task("lander", {}, "heuristic")
+    assert plan_from_settings(task, 0, {}, {"out_dir": "x", "adaptive_rule": {"gain": 0.7}}).adaptive_rule == {"gain": 0.7}
+    with pytest.raises(SystemExit, match="conf.yaml: evaluate: adaptive_rule: unknown"):
+        plan_from_settings(task, 0, {}, {"out_dir": "x", "adaptive_rule": {"gian": 0.7}}, where="conf.yaml: evaluate")

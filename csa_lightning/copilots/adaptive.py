@@ -24,6 +24,7 @@ and the probe level were each chosen once on the lander, pooled over its four pi
 `PROBE_ALPHA`: the data behind them), alpha_min / alpha_max = 0 / 1 leave the rule unclipped, and the
 grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.constant(c)`
 (alpha_min == alpha_max == c) skips the probe and is exactly `CSACopilot` at alpha min(c, alpha).
+`evaluate.adaptive_rule` (`AdaptiveRule.from_settings`) overrides constants to study the rule.
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, `extra_calls`). Rows whose level is 0 get
@@ -35,8 +36,8 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping, NamedTuple
 
 import torch
 from torch import Tensor
@@ -90,6 +91,20 @@ class AdaptiveRule:
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
         if not self.is_constant and self.probe_alpha == 0.0:
             raise ValueError("AdaptiveRule.probe_alpha must be > 0: at alpha 0 the probe returns a_u and measures nothing")
+
+    @classmethod
+    def from_settings(cls, settings: "Mapping[str, Any] | None") -> "AdaptiveRule":
+        """The method's rule with a config's overrides (`evaluate.adaptive_rule`, e.g. {alpha_min: 0.1});
+        an unknown name is an error that lists the known ones."""
+        settings = dict(settings or {})
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(settings) - set(known))
+        if unknown:
+            raise ValueError(f"adaptive_rule: unknown constant(s) {unknown}; known: {known}")
+        return cls(**settings)
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
 
     @classmethod
     def constant(cls, alpha: float) -> "AdaptiveRule":

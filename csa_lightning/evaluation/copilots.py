@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Any, Mapping
 
 from csa_lightning.copilots import CSA, CSA_ADAPTIVE, CSA_DAGGER, CSA_DAGGER_ADAPTIVE, DDPM, EDM_TEACHER, EDM_TEACHER_DAGGER, NONE, canonical_copilot_name
 from csa_lightning.copilots.base import Copilot, NoCopilot
@@ -26,8 +26,9 @@ CHECKPOINTS_READ: dict[str, tuple[str, ...]] = {
 
 
 def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec: EnvSpec, device: str = "cpu",
-                   teacher_steps: int = 18, seed: int = 0) -> dict[str, Copilot]:
-    """name -> Copilot; a copilot whose checkpoint is missing or of other dims is a clear error."""
+                   teacher_steps: int = 18, seed: int = 0, adaptive_rule: Mapping[str, Any] | None = None) -> dict[str, Copilot]:
+    """name -> Copilot; a copilot whose checkpoint is missing or of other dims is a clear error.
+    `adaptive_rule`: overrides of the adaptive copilots' constants (`AdaptiveRule.from_settings`; none: the method's)."""
     copilots: dict[str, Copilot] = {}
     for name in canonical_names(names):
         paths = [_checkpoint(checkpoints, stage) for stage in CHECKPOINTS_READ[name]]
@@ -38,9 +39,10 @@ def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec:
 
             copilots[name] = CSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER, device=device)
         elif name in (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE):  # alpha per step; the swept alpha is its upper bound
-            from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+            from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
 
-            copilots[name] = AdaptiveCSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER_ADAPTIVE, device=device)
+            copilots[name] = AdaptiveCSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER_ADAPTIVE, device=device,
+                                                                rule=AdaptiveRule.from_settings(adaptive_rule))
         elif name in (EDM_TEACHER, EDM_TEACHER_DAGGER):
             from csa_lightning.copilots.teacher import TeacherCopilot
 

@@ -25,7 +25,7 @@ PAPER_SEEDS, PAPER_EPISODES, SELECTION_SEEDS = 10, 30, 2
 NONE = "none"
 PLAN_KEYS = {"pilots", "pilot_names", "copilots", "alphas", "seeds", "episodes_per_seed", "selection_seeds",
              "env_kwargs", "out_dir", "checkpoints", "device", "teacher_steps", "progress", "workers", "full_sweep", "pilot_kwargs", "resume",
-             "copilot_alphas"}
+             "copilot_alphas", "adaptive_rule"}
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,9 @@ class EvaluationPlan:
     alphas: Sequence[float] = ()  # default task.alphas
     # copilot -> its own alpha grid instead of `alphas` (default: copilots.OWN_ALPHAS, e.g. csa-adaptive at 1.0)
     copilot_alphas: Mapping[str, Sequence[float]] = field(default_factory=dict)
+    # overrides of the adaptive copilots' constants (`AdaptiveRule` fields, e.g. {alpha_min: 0.1}); empty: the
+    # method's own, fixed once (copilots/adaptive.py). For studying the rule: tuning it per task is what it avoids
+    adaptive_rule: Mapping[str, float] = field(default_factory=dict)
     seeds: Sequence[int] = tuple(range(PAPER_SEEDS))
     selection_seeds: Sequence[int] = tuple(range(SELECTION_SEEDS))
     episodes_per_seed: int = PAPER_EPISODES
@@ -61,6 +64,7 @@ class EvaluationPlan:
         object.__setattr__(self, "alphas", tuple(sorted({_alpha(a) for a in (self.alphas or self.task.alphas)})))
         object.__setattr__(self, "copilots", tuple(self.copilots))
         object.__setattr__(self, "copilot_alphas", _copilot_alphas(self.copilot_alphas))
+        object.__setattr__(self, "adaptive_rule", _adaptive_rule(self.adaptive_rule))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         object.__setattr__(self, "selection_seeds", tuple(int(s) for s in self.selection_seeds))
         object.__setattr__(self, "checkpoints", {str(k): str(v) for k, v in dict(self.checkpoints).items()})
@@ -94,6 +98,16 @@ def _copilot_alphas(value: Any) -> dict[str, tuple[float, ...]]:
     if not isinstance(value, Mapping):
         raise ValueError(f"copilot_alphas must map copilot names to lists of alphas, e.g. {{csa-adaptive: [1.0]}}, got {value!r}")
     return {str(name): tuple(sorted({_alpha(a) for a in _sequence(f"copilot_alphas.{name}", v)})) for name, v in value.items()}
+
+
+def _adaptive_rule(value: Any) -> dict[str, float]:
+    """The overrides as a plain dict, checked once by `AdaptiveRule` itself (names and ranges)."""
+    from csa_lightning.copilots.adaptive import AdaptiveRule
+
+    if not isinstance(value, Mapping):
+        raise ValueError(f"adaptive_rule must map AdaptiveRule constants to numbers, e.g. {{alpha_min: 0.1}}, got {value!r}")
+    AdaptiveRule.from_settings(value)
+    return {str(k): v for k, v in value.items()}
 
 
 def _evaluated_alphas(value: Any, copilots: Sequence[str]) -> Any:
@@ -188,6 +202,7 @@ def plan_from_settings(task: Task, pipeline_seed: int, checkpoints: Mapping[str,
             copilots=copilots,
             alphas=tuple(_alpha(a) for a in _sequence(f"{where}.alphas", settings.get("alphas") or ())),
             copilot_alphas=_evaluated_alphas(settings.get("copilot_alphas") or {}, copilots),
+            adaptive_rule=settings.get("adaptive_rule") or {},
             checkpoints=dict(checkpoints),
             **kwargs,
         )

@@ -73,7 +73,7 @@ class UnitRunner:
         self.plan = plan
         spec = plan.task.spec
         self.copilots = dict(copilots) if copilots is not None else build_copilots(
-            plan.copilots, plan.checkpoints, spec, plan.device, plan.teacher_steps, plan.pipeline_seed)
+            plan.copilots, plan.checkpoints, spec, plan.device, plan.teacher_steps, plan.pipeline_seed, plan.adaptive_rule)
         self.copilots.setdefault(NONE, NoCopilot(spec.state_dim, spec.action_dim))
         self.expert = plan.task.make_expert()
         self.env = plan.task.make_env(plan.episodes_per_seed)
@@ -226,7 +226,7 @@ def evaluate(plan: EvaluationPlan, copilots: Mapping[str, Copilot] | None = None
     parallel = copilots is None and (executor is not None or plan.workers > 1)
     local = None if parallel else UnitRunner(plan, copilots)
     in_main = local.copilots if local is not None else build_copilots(
-        plan.copilots, plan.checkpoints, spec, plan.device, plan.teacher_steps, plan.pipeline_seed)
+        plan.copilots, plan.checkpoints, spec, plan.device, plan.teacher_steps, plan.pipeline_seed, plan.adaptive_rule)
     in_main = {NONE: NoCopilot(spec.state_dim, spec.action_dim), **in_main}
     check_dims(in_main, spec)
     names = [NONE, *[c for c in (plan.copilots if copilots is None else in_main) if c != NONE]]
@@ -313,7 +313,7 @@ def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequen
         "pipeline_seed": int(plan.pipeline_seed),
         "pilots": dict(plan.pilots),
         "pilot_kwargs": dict(plan.pilot_kwargs),
-        "copilots": {name: {"class": type(copilots[name]).__name__, "extra_calls_per_act": copilots[name].extra_calls(max(plan.alphas_for(name)))} for name in names},
+        "copilots": {name: _copilot_entry(copilots[name], plan.alphas_for(name)) for name in names},
         "alphas": list(plan.alphas),
         "copilot_alphas": {name: list(plan.alphas_for(name)) for name in names if name != NONE},
         "mode": "full_sweep" if plan.full_sweep or not select else "table",
@@ -332,6 +332,15 @@ def _report(plan: EvaluationPlan, copilots: Mapping[str, Copilot], names: Sequen
         "library_versions": library_versions(),
         "device": device_info(plan.device),
     }
+
+
+def _copilot_entry(copilot: Copilot, alphas: Sequence[float]) -> dict[str, Any]:
+    """What results.json says of a copilot: its class, its calls beyond the student's, an adaptive one's rule."""
+    entry: dict[str, Any] = {"class": type(copilot).__name__, "extra_calls_per_act": copilot.extra_calls(max(alphas))}
+    rule = getattr(copilot, "rule", None)
+    if rule is not None:
+        entry["rule"] = rule.to_dict()
+    return entry
 
 
 def write_outputs(out_dir: str, report: Mapping[str, Any]) -> None:

@@ -74,8 +74,15 @@ def _header(report: Mapping[str, Any]) -> list[str]:
         f"Inference time: median ± std wall time of one `act` call at batch 1 on {dev['name']} ({dev['description']}, "
         f"{dev['torch_num_threads']} torch threads), after warm-up. NFE: denoiser calls per action "
         "(the -dagger variants add one forward-model call).",
+        *_rules(report),
         "",
     ]
+
+
+def _rules(report: Mapping[str, Any]) -> list[str]:
+    """One line per adaptive copilot: the rule constants its alpha came from (results.json: copilots.<name>.rule)."""
+    return [f"{name}: alpha per step by the rule " + ", ".join(f"{k} {v:g}" for k, v in entry["rule"].items()) + "."
+            for name, entry in report["copilots"].items() if isinstance(entry, Mapping) and entry.get("rule")]
 
 
 def _table1(report: Mapping[str, Any]) -> list[str]:

@@ -6,6 +6,7 @@ copilot's generators), so it can be kept. Each finished unit is written atomical
 
 * the task (env, env kwargs, expert), the pipeline seed, episodes per seed, device, teacher steps;
 * the unit (pilot, its eps and options, copilot, alpha, split, seed block);
+* an adaptive copilot's rule constants (`EvaluationPlan.adaptive_rule` over the method's own);
 * the bytes of the checkpoints *that copilot* reads (`copilots.CHECKPOINTS_READ`: adding a DDPM
   leaves the CSA units valid);
 * the source of the `csa_lightning` package and the versions of the libraries that step the envs.
@@ -27,11 +28,14 @@ import numpy as np
 
 from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_json
+from csa_lightning.copilots import CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE
+from csa_lightning.copilots.adaptive import AdaptiveRule
 from csa_lightning.evaluation.copilots import CHECKPOINTS_READ
 from csa_lightning.evaluation.rollout import RolloutResult
 from csa_lightning.versions import library_versions
 
 FORMAT = 1
+ADAPTIVE = (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE)  # their units also depend on the rule's constants
 _ARRAYS = {"success": bool, "crash": bool, "timeout": bool, "episode_return": np.float64,
            "episode_length": np.int64, "action_deviation": np.float64}
 
@@ -59,6 +63,7 @@ class UnitStore:
                 if stage in plan.checkpoints and stage not in checkpoints:
                     checkpoints[stage] = file_sha256(plan.checkpoints[stage])
         self._checkpoints = checkpoints
+        self._rule = AdaptiveRule.from_settings(plan.adaptive_rule).to_dict()  # what the adaptive copilots run
         # the task's eps of every pilot and its default alpha grid are left out: a unit's episodes
         # depend on its own pilot's eps and its own alpha (in `key`), so changing one pilot's eps
         # reruns that pilot's units only
@@ -69,7 +74,8 @@ class UnitStore:
 
     def key(self, unit: Any) -> dict[str, Any]:
         stages = CHECKPOINTS_READ[unit.copilot]
-        return {**self._common, "pilot": unit.pilot, "eps": float(self.plan.pilots[unit.pilot]),
+        rule = {"adaptive_rule": self._rule} if unit.copilot in ADAPTIVE else {}
+        return {**self._common, **rule, "pilot": unit.pilot, "eps": float(self.plan.pilots[unit.pilot]),
                 "pilot_kwargs": self.plan.pilot_kwargs.get(unit.pilot, {}), "copilot": unit.copilot,
                 "alpha": float(unit.alpha), "split": unit.split, "seed": int(unit.seed),
                 "checkpoints": {s: self._checkpoints[s] for s in stages}}
