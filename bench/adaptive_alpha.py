@@ -17,9 +17,13 @@ p50 / p90 over `--repeats` interleaved calls.
 true deviation of each pilot's action (correlation and mean ratio); the rule's PROBE_ALPHA is the
 level with the best pooled correlation (copilots/adaptive.py).
 
-`--gain-check g1,g2,...`: success / crash of csa-adaptive (cap 1) at each gain on the lander's selection
+`--gain-check g1,g2,...`: success / crash of the adaptive copilots (cap 1) at each gain on the lander's selection
 seeds (blocks 0, 1 of the "selection" stream, 30 episodes each, the protocol's own units), per pilot and
-pooled over the four; the rule's GAIN is the middle of the best plateau.
+pooled over the four; the rule's GAIN is the middle of the best plateau. `--rule-check 'gain=0.5;alpha_min=0.2'`
+compares any rules (`AdaptiveRule` overrides) the same way, on `--config`'s task and eps when given:
+
+    .venv/bin/python bench/adaptive_alpha.py --config conf/charger_long.yaml \
+        --student runs/charger_long/student/checkpoints/best.ckpt --rule-check 'gain=0.5;alpha_min=0.2;gain=1' --pilots noisy,laggy,noised
 """
 
 from __future__ import annotations
@@ -159,28 +163,51 @@ def probe_check(csa: CSACopilot, task: Task, episodes: int, steps: int) -> dict:
     return out
 
 
-def gain_check(student: str, gains: list[float]) -> dict:
-    """Pooled selection-seed success of the rule at each gain (the evaluation protocol's work units)."""
+def rule_check(student: str, rules: dict[str, dict], config: str | None, pilots: list[str] | None) -> dict:
+    """Success / crash of each rule (cap 1; both adaptive copilots) on the selection seeds (blocks 0, 1 of the
+    "selection" stream, 30 episodes each: the protocol's own units), per pilot and pooled. Without `config`:
+    the lander at the paper's eps (where GAIN was chosen); with one, its task, eps and evaluation settings."""
     from csa_lightning.copilots.adaptive import AdaptiveRule
     from csa_lightning.evaluation.plan import EvaluationPlan
     from csa_lightning.evaluation.protocol import Unit, UnitRunner
 
-    csa = CSACopilot.from_checkpoint(student)
-    copilots = {f"gain={g:g}": AdaptiveCSACopilot(csa, AdaptiveRule(gain=g)) for g in gains}
-    plan = EvaluationPlan(task=Task("lander", {}, "heuristic"), out_dir="/tmp", pilots=PAPER_EPS["lander"], copilots=tuple(copilots),
-                          alphas=(1.0,), selection_seeds=(0, 1), episodes_per_seed=30)
+    csa = {dagger: CSACopilot.from_checkpoint(student, dagger=dagger) for dagger in (False, True)}
+    copilots = {f"{'csa-dagger' if dagger else 'csa'}-adaptive[{name}]": AdaptiveCSACopilot(csa[dagger], AdaptiveRule.from_settings(rule))
+                for name, rule in rules.items() for dagger in (False, True)}
+    if config:
+        from csa_lightning.pipeline import Pipeline
+
+        base = Pipeline(config).evaluation_plan()
+        plan = EvaluationPlan(task=base.task, out_dir="/tmp", pipeline_seed=base.pipeline_seed, pilots=base.pilots, copilots=tuple(copilots),
+                              alphas=(1.0,), selection_seeds=(0, 1), episodes_per_seed=base.episodes_per_seed)
+    else:
+        plan = EvaluationPlan(task=Task("lander", {}, "heuristic"), out_dir="/tmp", pilots=PAPER_EPS["lander"], copilots=tuple(copilots),
+                              alphas=(1.0,), selection_seeds=(0, 1), episodes_per_seed=30)
     runner = UnitRunner(plan, copilots)
     out: dict = {}
     for name in copilots:
         cells = {}
-        for pilot in plan.pilots:
+        for pilot in pilots or list(plan.pilots):
             results = [runner.run(Unit(pilot, name, 1.0, "selection", seed)) for seed in plan.selection_seeds]
             cells[pilot] = {"success": float(np.mean([r.success.mean() for r in results]) * 100),
-                            "crash": float(np.mean([r.crash.mean() for r in results]) * 100)}
+                            "crash": float(np.mean([r.crash.mean() for r in results]) * 100),
+                            "action_deviation": float(np.mean([r.action_deviation.mean() for r in results]))}
         out[name] = {**cells, "pooled_success": float(np.mean([c["success"] for c in cells.values()]))}
         print(name, json.dumps(out[name]), flush=True)
     runner.close()
     return out
+
+
+def parse_rules(text: str) -> dict[str, dict]:
+    """"gain=0.5;alpha_min=0.2;gain=1,alpha_min=0.1" -> {label: {constant: value}} (one rule per ';')."""
+    rules = {}
+    for item in text.split(";"):
+        rule = {}
+        for pair in filter(None, item.split(",")):
+            name, _, value = pair.partition("=")
+            rule[name] = int(value) if name == "grid_levels" else float(value)
+        rules[item or "default"] = rule
+    return rules
 
 
 def main() -> None:
@@ -192,6 +219,9 @@ def main() -> None:
     p.add_argument("--out", default="/tmp/adaptive_alpha.png")
     p.add_argument("--probe-check", action="store_true")
     p.add_argument("--gain-check", default=None, help="comma-separated gains to compare on the selection seeds")
+    p.add_argument("--rule-check", default=None, help="rules to compare on the selection seeds, ';'-separated AdaptiveRule "
+                                                      "overrides, e.g. 'gain=0.5;alpha_min=0.2;gain=1' (an empty one: the default)")
+    p.add_argument("--pilots", default=None, help="comma-separated pilots for --rule-check (default: all of the task's)")
     args = p.parse_args()
     torch.set_num_threads(1)
     task = Task("lander", {}, "heuristic", eps=PAPER_EPS["lander"])
@@ -199,8 +229,9 @@ def main() -> None:
         from csa_lightning.pipeline import Pipeline
 
         task = Pipeline(args.config).task
-    if args.gain_check:
-        gain_check(args.student, [float(g) for g in args.gain_check.split(",")])
+    if args.gain_check or args.rule_check:
+        rules = parse_rules(args.rule_check) if args.rule_check else {f"gain={g}": {"gain": float(g)} for g in args.gain_check.split(",")}
+        rule_check(args.student, rules, args.config, args.pilots.split(",") if args.pilots else None)
         return
     if args.probe_check:
         print(json.dumps(probe_check(CSACopilot.from_checkpoint(args.student), task, 8, 200), indent=1))
