@@ -199,15 +199,11 @@ def rule_check(student: str, rules: dict[str, dict], config: str | None, pilots:
 
 
 def parse_rules(text: str) -> dict[str, dict]:
-    """"gain=0.5;alpha_min=0.2;gain=1,alpha_min=0.1" -> {label: {constant: value}} (one rule per ';')."""
-    rules = {}
-    for item in text.split(";"):
-        rule = {}
-        for pair in filter(None, item.split(",")):
-            name, _, value = pair.partition("=")
-            rule[name] = int(value) if name == "grid_levels" else float(value)
-        rules[item or "default"] = rule
-    return rules
+    """"gain=0.5;alpha_min=0.2;gain=1,alpha_min=0.1" -> {label: {constant: value}}: one rule per ';', each
+    parsed as `evaluate --adaptive_rule` parses its value (an empty one: the method's rule)."""
+    from csa_lightning.cli import _adaptive_rule
+
+    return {item or "default": _adaptive_rule(item) or {} for item in text.split(";")}
 
 
 def main() -> None:
