@@ -39,7 +39,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, noise_level  # noqa: E402
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, noise_level  # noqa: E402
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.pilots import PAPER_EPS, make_pilot  # noqa: E402
 from csa_lightning.seeds import block_seeds  # noqa: E402
@@ -167,7 +167,6 @@ def rule_check(student: str, rules: dict[str, dict], config: str | None, pilots:
     """Success / crash of each rule (cap 1; both adaptive copilots) on the selection seeds (blocks 0, 1 of the
     "selection" stream, 30 episodes each: the protocol's own units), per pilot and pooled. Without `config`:
     the lander at the paper's eps (where GAIN was chosen); with one, its task, eps and evaluation settings."""
-    from csa_lightning.copilots.adaptive import AdaptiveRule
     from csa_lightning.evaluation.plan import EvaluationPlan
     from csa_lightning.evaluation.protocol import Unit, UnitRunner
 
@@ -200,10 +199,8 @@ def rule_check(student: str, rules: dict[str, dict], config: str | None, pilots:
 
 def parse_rules(text: str) -> dict[str, dict]:
     """"gain=0.5;alpha_min=0.2;gain=1,alpha_min=0.1" -> {label: {constant: value}}: one rule per ';', each
-    parsed as `evaluate --adaptive_rule` parses its value (an empty one: the method's rule)."""
-    from csa_lightning.cli import _adaptive_rule
-
-    return {item or "default": _adaptive_rule(item) or {} for item in text.split(";")}
+    parsed as `evaluate --adaptive_rule` parses its value (`AdaptiveRule.parse_overrides`; an empty one: the method's rule)."""
+    return {item or "default": AdaptiveRule.parse_overrides(item) or {} for item in text.split(";")}
 
 
 def main() -> None:

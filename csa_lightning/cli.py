@@ -179,16 +179,13 @@ def _copilot_alphas(values: list[str] | None) -> dict[str, list[float]] | None:
 
 
 def _adaptive_rule(value: str | None) -> dict[str, float] | None:
-    """"alpha_min=0.1,gain=0.5" -> {"alpha_min": 0.1, "gain": 0.5} (grid_levels an integer); AdaptiveRule checks the names."""
-    if not value:
-        return None
-    out: dict[str, float] = {}
-    for item in value.split(","):
-        name, sep, number = item.partition("=")
-        if not sep or not name or not number:
-            raise SystemExit(f"--adaptive_rule takes NAME=V[,NAME=V...], e.g. alpha_min=0.1; got {value!r}")
-        out[name] = int(number) if name == "grid_levels" and number.isdigit() else _float(number)
-    return out
+    """`--adaptive_rule alpha_min=0.1,gain=0.5` (`AdaptiveRule.parse_overrides`); a malformed value exits with its message."""
+    from csa_lightning.copilots.adaptive import AdaptiveRule
+
+    try:
+        return AdaptiveRule.parse_overrides(value)
+    except ValueError as err:
+        raise SystemExit(f"--{err}") from None
 
 
 def _evaluate(args: Sequence[str]) -> None:

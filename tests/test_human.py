@@ -320,3 +320,74 @@ def test_rollout_callback_logs_videos_on_the_lander_and_not_on_maniskill(student
 def test_play_has_its_own_seed_stream():
     assert seeds.STREAMS["play"] == 7 and list(seeds.STREAMS)[-1] == "play"
     assert seeds.stream_of(seeds.episode_seeds("play", 3, 1, first=5)[0]) == ("play", 3, 5)
+
+
+# --- the adaptive copilot in play (issue 14) ------------------------------------------------------
+ADAPTIVE_FRAMES = 150
+ADAPTIVE_KEYS = [{"frame": 0, "type": "down", "key": "up"}, {"frame": 40, "type": "down", "key": "left"},  # actions that vary
+                 {"frame": 60, "type": "press", "key": "-"}, {"frame": 61, "type": "press", "key": "-"},  # cap 1.0 -> 0.9
+                 {"frame": 80, "type": "up", "key": "left"}, {"frame": 110, "type": "up", "key": "up"}]
+
+
+@pytest.fixture(scope="module")
+def played_adaptive(tmp_path_factory, student) -> Path:
+    """`play --adaptive --dagger` headless: csa-dagger-adaptive, the live alpha its cap (from 1.0)."""
+    from csa_lightning.human import play
+
+    folder = tmp_path_factory.mktemp("play_adaptive")
+    keys = folder / "keys.json"
+    keys.write_text(json.dumps(ADAPTIVE_KEYS))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SDL_VIDEODRIVER", "dummy")
+        mp.setenv("SDL_AUDIODRIVER", "dummy")
+        return play.main(["--config", CONFIG, "--student", student, "--dagger", "--adaptive", "--adaptive_rule", "gain=1",
+                          "--keys", str(keys), "--max_frames", str(ADAPTIVE_FRAMES), "--out", str(folder / "session")])
+
+
+def test_play_adaptive_records_the_alpha_it_chose_under_the_cap(played_adaptive, student):
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+
+    s = load_session(played_adaptive)
+    d, meta = s.data, s.metadata
+    assert meta["copilot"]["name"] == "csa-dagger-adaptive" and meta["copilot"]["adaptive_rule"]["gain"] == 1.0
+    cap, applied, frame = d["alpha"].numpy(), d["applied_alpha"].numpy(), d["frame"].numpy()
+    np.testing.assert_allclose(cap, np.where(frame < 60, 1.0, np.where(frame < 61, 0.95, 0.9)), atol=1e-6)  # starts at the rule alone
+    assert (applied <= cap + 1e-6).all() and (applied >= 0).all() and len(np.unique(applied)) > 1
+    # each row's action and applied alpha are the copilot's, recomputed from what the row recorded
+    copilot = AdaptiveCSACopilot.from_checkpoint(student, dagger=True, rule=AdaptiveRule(gain=1.0))
+    obs, pilot = d["observation"].numpy(), d["pilot_action"].numpy()
+    for r in range(0, len(s), 7):
+        np.testing.assert_allclose(copilot.act(obs[r], pilot[r], float(cap[r])), d["copilot_action"].numpy()[r], atol=1e-5)
+        assert float(copilot.last_choice.alpha[0]) == pytest.approx(float(applied[r]), abs=1e-6)
+
+
+def test_a_format_1_session_is_still_read(played, tmp_path):
+    """Sessions recorded before applied_alpha existed load with it derived from the setting."""
+    old = tmp_path / "old"
+    shutil.copytree(played["session"], old)
+    meta = json.loads((old / "metadata.json").read_text())
+    (old / "metadata.json").write_text(json.dumps({**meta, "format": 1}))
+    tensors = json.loads((old / "tensors" / "meta.json").read_text())
+    del tensors["applied_alpha"]
+    (old / "tensors" / "meta.json").write_text(json.dumps(tensors))
+    (old / "tensors" / "applied_alpha.memmap").unlink()
+    new, upgraded = load_session(played["session"]).data, load_session(old).data
+    np.testing.assert_array_equal(upgraded["applied_alpha"].numpy(), new["applied_alpha"].numpy())
+    (old / "metadata.json").write_text(json.dumps({**meta, "format": 99}))
+    with pytest.raises(SessionError, match=r"format 99; this version reads formats \[1, 2\]"):
+        load_session(old)
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--adaptive_rule", "gain=1"], "add --adaptive"),
+    (["--adaptive", "--adaptive_rule", "gian=1"], r"unknown constant\(s\) \['gian'\]"),
+    (["--adaptive", "--adaptive_rule", "gain"], "NAME=V"),
+    (["--adaptive", "--no_copilot"], "--no_copilot flies unassisted"),
+])
+def test_play_refuses_a_bad_adaptive_request_before_the_window_opens(student, monkeypatch, flags, match):
+    from csa_lightning.human import play
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setattr(play, "fly", lambda *a, **k: pytest.fail("flew"))
+    with pytest.raises(SystemExit, match=match):
+        play.main(["--config", CONFIG, "--student", student, *flags])

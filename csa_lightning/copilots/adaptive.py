@@ -103,6 +103,24 @@ class AdaptiveRule:
             raise ValueError(f"adaptive_rule: unknown constant(s) {unknown}; known: {known}")
         return cls(**settings)
 
+    @classmethod
+    def parse_overrides(cls, text: str | None) -> dict[str, float] | None:
+        """The command-line form of the overrides, "alpha_min=0.1,gain=0.5" -> {"alpha_min": 0.1, "gain": 0.5}
+        (`evaluate`, `play` and `export --adaptive_rule`; grid_levels an integer); None for none. A malformed item
+        is a ValueError; `from_settings` then checks the names and the rule its ranges."""
+        if not text:
+            return None
+        out: dict[str, float] = {}
+        for item in text.split(","):
+            name, sep, number = (part.strip() for part in item.partition("="))
+            if not sep or not name or not number:
+                raise ValueError(f"adaptive_rule takes NAME=V[,NAME=V...], e.g. alpha_min=0.1; got {text!r}")
+            try:
+                out[name] = int(number) if name == "grid_levels" and number.isdigit() else float(number)
+            except ValueError:
+                raise ValueError(f"adaptive_rule: {name}={number!r} is not a number") from None
+        return out
+
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
 
@@ -225,6 +243,10 @@ class AdaptiveCSACopilot(Copilot):
         if probe is not None and alpha == self.rule.probe_alpha:
             return probe
         return self.csa.act_given_intent(state, user_action, alpha, intent)
+
+    def sigma(self, alpha: float) -> float:
+        """The noise level CSA denoises from at `alpha` (the student's schedule): the cap's, or a chosen level's."""
+        return self.csa.sigma(alpha)
 
     def nfe(self, alpha: float) -> int:
         """Student calls per act (at most): the probe and the call at the chosen level; 1 for a constant rule."""

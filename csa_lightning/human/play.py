@@ -1,4 +1,4 @@
-"""`python -m csa_lightning play --config conf/lander.yaml [--student CKPT] [--dagger]`: fly the lander yourself.
+"""`python -m csa_lightning play --config conf/lander.yaml [--student CKPT] [--dagger] [--adaptive]`: fly the lander yourself.
 
 A pygame window shows the gymnasium lander's own rendering (the flags mark the pad: the pad is drawn
 for you, the copilot never sees it - it gets ``obs["observation"]`` as in training). Your action
@@ -10,7 +10,10 @@ arrows from the lander show your action (orange) and the copilot's corrected one
 The loop runs at the env's own rate (50 FPS) on absolute deadlines (`FramePacer`), so a slow frame
 does not shift the ones after it; the frame-time distribution is recorded. Every step is recorded
 (`csa_lightning.human.session`) and the session is written when you quit, even after an error.
-Default copilot: the pipeline's student, ``Pipeline(config).artefact("student")``.
+Default copilot: the pipeline's student, ``Pipeline(config).artefact("student")``. `--adaptive` flies
+`csa-adaptive` (`csa-dagger-adaptive` with `--dagger`): it picks each step's alpha itself, the live
+alpha is its cap (starting at 1.0, the rule alone, as in evaluation: `copilots.OWN_ALPHAS`), and the
+HUD and the recording show the alpha it applied.
 """
 
 from __future__ import annotations
@@ -214,6 +217,10 @@ class PlayLoop:
             assist = "no copilot (--no_copilot)"
         else:
             assist = f"copilot {'ON' if c.copilot_on else 'OFF'} ({c.copilot.name})   alpha {c.alpha:.2f}   sigma {c.sigma:.3f}"
+            if c.adaptive:  # the live alpha is its cap
+                r = c.last_result
+                applied = f"{r.applied_alpha:.2f}" if r is not None and c.assisting else "-"
+                assist = f"copilot {'ON' if c.copilot_on else 'OFF'} ({c.copilot.name})   cap {c.alpha:.2f}   applied alpha {applied}"
         lat = list(c.latencies_ms)[-HUD_WINDOW:]
         lat_text = f"{np.percentile(lat, 50):.2f} ms (p99 {np.percentile(lat, 99):.2f})" if lat else "-"
         frame_text = f"{np.percentile(self.recent, 50):.1f} ms (p99 {np.percentile(self.recent, 99):.1f})" if self.recent else "-"
@@ -238,8 +245,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", "-c", required=True, help="a pipeline config, e.g. conf/lander.yaml")
     p.add_argument("--student", default=None, help="student checkpoint (default: the pipeline's student artefact)")
     p.add_argument("--dagger", action="store_true", help="CSA-dagger: the student's forward model gives the intent")
+    p.add_argument("--adaptive", action="store_true", help="the adaptive copilot: alpha chosen per step, the live alpha its cap")
+    p.add_argument("--adaptive_rule", default=None, metavar="NAME=V,...", help="with --adaptive: overrides of its rule's constants, e.g. gain=1")
     p.add_argument("--no_copilot", action="store_true", help="fly unassisted (no checkpoint needed)")
-    p.add_argument("--alpha", type=float, default=None, help="starting alpha (default: the median of the config's evaluate.alphas; conf/lander.yaml: 0.35)")
+    p.add_argument("--alpha", type=float, default=None, help="starting alpha (default: the median of the config's evaluate.alphas, "
+                                                              "conf/lander.yaml: 0.35; with --adaptive 1.0, the rule alone)")
     p.add_argument("--alpha_step", type=float, default=d.alpha_step, help=f"alpha change per key press (default {d.alpha_step})")
     p.add_argument("--copilot_off", action="store_true", help="start with the copilot switched off (C switches it on)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="stop after this many episodes (default 0: until you quit)")
@@ -257,25 +267,25 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_copilot(pipe, student: str | None, dagger: bool, warm_alpha: float):
-    """The CSA copilot from `student` or the pipeline's artefact, compiled and warmed up; (copilot, record)."""
-    from csa_lightning.copilots.csa import CSACopilot
+def load_copilot(pipe, student: str | None, dagger: bool, warm_alpha: float, adaptive: bool = False,
+                 adaptive_rule: str | None = None):
+    """The copilot (`cockpit.session_copilot`) from `student` or the pipeline's artefact, compiled and warmed
+    up; (copilot, record). Every problem is a SystemExit that says what to do."""
+    from csa_lightning.copilots.adaptive import AdaptiveRule
+    from csa_lightning.human.cockpit import session_copilot
 
     path = Path(student) if student else Path(pipe.artefact("student"))
     if not path.is_file():
         raise SystemExit(f"no student checkpoint at {str(path)!r}: train one (`python -m csa_lightning fit --config {pipe.path}`), "
                          "pass --student <checkpoint>, or fly unassisted with --no_copilot")
     try:
-        copilot = CSACopilot.from_checkpoint(path, dagger=dagger)
+        copilot, record = session_copilot(path, dagger, adaptive, AdaptiveRule.parse_overrides(adaptive_rule))
     except (ValueError, KeyError, RuntimeError) as err:
         raise SystemExit(f"cannot use {str(path)!r} as the copilot: {err}") from None
     state, action = np.zeros(copilot.state_dim, np.float32), np.zeros(copilot.action_dim, np.float32)
     for _ in range(5):  # trace / freeze the graph and let the profiling executor settle before the first frame
         copilot.act(state, action, max(warm_alpha, 0.05))
-    from csa_lightning.human.session import checkpoint_record
-
-    return copilot, {**checkpoint_record(path, copilot.name, dagger), "sigma_min": copilot.sigma_min, "sigma_max": copilot.sigma_max,
-                     "rho": copilot.rho}
+    return copilot, record
 
 
 def settings_from(ns: argparse.Namespace) -> PlaySettings:
@@ -298,8 +308,12 @@ def main(args: Sequence[str]) -> Path:
     if task.env != "lander":
         raise SystemExit(f"play flies the lander; {ns.config} has env {task.env!r} (use conf/lander.yaml)")
     settings = settings_from(ns)
-    alpha = settings.alpha(task.alphas)
-    copilot, copilot_record = (None, None) if ns.no_copilot else load_copilot(pipe, ns.student, ns.dagger, alpha)
+    if ns.no_copilot and (ns.adaptive or ns.adaptive_rule):
+        raise SystemExit("play: --no_copilot flies unassisted; drop --adaptive / --adaptive_rule, or --no_copilot")
+    from csa_lightning.human.cockpit import starting_alpha
+
+    alpha = starting_alpha(settings.initial_alpha, ns.adaptive, settings.alpha(task.alphas))
+    copilot, copilot_record = (None, None) if ns.no_copilot else load_copilot(pipe, ns.student, ns.dagger, alpha, ns.adaptive, ns.adaptive_rule)
     keys = None
     if ns.keys:
         from csa_lightning.human.controls import ScriptedKeys

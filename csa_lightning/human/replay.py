@@ -8,8 +8,8 @@ Every frame carries the pilot's and the copilot's arrows and a HUD of the record
 copilot switch and latency; each episode ends on its outcome banner.
 
 TensorBoard (default: ``<session>/../tensorboard/<session name>``, written atomically): one video
-per episode (an animated GIF, smaller and slower than the file) and the per-step alpha, copilot
-switch, action correction and latency as scalars.
+per episode (an animated GIF, smaller and slower than the file) and the per-step alpha (the setting
+and the one applied: an adaptive copilot's own), copilot switch, action correction and latency as scalars.
 """
 
 from __future__ import annotations
@@ -61,8 +61,8 @@ class Replayer:
         from csa_lightning.human import draw
 
         info, rows = self.meta["episodes"][e], self.session.episode_rows(e)
-        d = {k: self.session.data[k][rows].numpy() for k in ("observation", "pilot_action", "copilot_action", "action", "alpha", "sigma",
-                                                              "copilot_on", "copilot_ms", "time", "step")}
+        d = {k: self.session.data[k][rows].numpy() for k in ("observation", "pilot_action", "copilot_action", "action", "alpha", "applied_alpha",
+                                                              "sigma", "copilot_on", "copilot_ms", "time", "step")}
         recorded_next = self.session.data["next", "observation"][rows].numpy()
         obs, _ = self.env.reset(seed=int(info["seed"]))
         if len(d["observation"]):
@@ -88,9 +88,15 @@ class Replayer:
         on, (p0, p1), (c0, c1) = bool(d["copilot_on"][i]), d["pilot_action"][i], d["copilot_action"][i]
         assisted = on and float(d["alpha"][i]) > 0
         return [f"replay {self.session.path.name}   episode {e + 1}/{len(self.meta['episodes'])}   step {int(d['step'][i])}   t {d['time'][i]:.2f} s",
-                f"copilot {'ON' if on else 'OFF'}   alpha {d['alpha'][i]:.2f}   sigma {d['sigma'][i]:.3f}   latency {d['copilot_ms'][i]:.2f} ms",
+                f"copilot {'ON' if on else 'OFF'}   alpha {d['alpha'][i]:.2f}{self._applied(d, i)}   sigma {d['sigma'][i]:.3f}   "
+                f"latency {d['copilot_ms'][i]:.2f} ms",
                 (f"pilot ({p0:+.2f}, {p1:+.2f})", draw.PILOT_COLOR),
                 (f"copilot ({c0:+.2f}, {c1:+.2f})" if assisted else "copilot -", draw.COPILOT_COLOR)]
+
+    def _applied(self, d: dict[str, np.ndarray], i: int) -> str:
+        """An adaptive copilot's own alpha beside its cap (a fixed copilot applies the setting: nothing to add)."""
+        copilot = self.meta.get("copilot") or {}
+        return f" (applied {d['applied_alpha'][i]:.2f})" if copilot.get("adaptive_rule") is not None else ""
 
     def close(self) -> None:
         self.env.close()
@@ -112,7 +118,8 @@ def write_tensorboard(folder: Path, session: Session, tb_frames: dict[int, list[
                 log_video(writer, f"replay/episode_{e:03d}", frames, e, fps / stride)
                 writer.add_scalar("episode/return", meta["episodes"][e]["return"], e)
                 writer.add_scalar("episode/success", float(meta["episodes"][e]["outcome"] == "success"), e)
-            for name, values in (("alpha", data["alpha"].numpy()), ("copilot_on", data["copilot_on"].numpy().astype(float)),
+            for name, values in (("alpha", data["alpha"].numpy()), ("applied_alpha", data["applied_alpha"].numpy()),
+                                 ("copilot_on", data["copilot_on"].numpy().astype(float)),
                                  ("action_correction", correction), ("copilot_ms", data["copilot_ms"].numpy())):
                 for row, value in enumerate(values):
                     writer.add_scalar(f"session/{name}", float(value), row)

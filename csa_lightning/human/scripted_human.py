@@ -26,13 +26,14 @@ from csa_lightning.atomic import ensure_writable
 from csa_lightning.copilots.base import Copilot
 from csa_lightning.envs.lander import GoalLunarLander, lander_spec
 from csa_lightning.experts import make_expert
-from csa_lightning.human.cockpit import Cockpit
-from csa_lightning.human.session import SessionRecorder, checkpoint_record
+from csa_lightning.human.cockpit import Cockpit, session_copilot, starting_alpha
+from csa_lightning.human.session import SessionRecorder
 from csa_lightning.human.settings import PlaySettings, ScriptedHumanSettings
-from csa_lightning.pilots import Pilot
+from csa_lightning.pilots import DEFAULT_ALPHAS, Pilot
 from csa_lightning.seeds import derived_seed
 
 DEFAULT_EPISODES = 10  # ~3K steps, ~0.5 MB: enough for a recorded pilot in tests and demos
+DEFAULT_ALPHA = float(np.median(DEFAULT_ALPHAS["lander"]))  # with --student: the median of the lander's default grid (0.3)
 
 
 class ScriptedHuman(Pilot):
@@ -114,7 +115,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--key_threshold", type=float, default=d.key_threshold, help=f"expert action above which a key is pressed (default {d.key_threshold})")
     p.add_argument("--student", default=None, help="a student checkpoint to fly with (default: no copilot)")
     p.add_argument("--dagger", action="store_true", help="CSA-dagger (the student's forward model gives the intent)")
-    p.add_argument("--alpha", type=float, default=0.3, help="assistance with --student (default 0.3, the lander grid's median)")
+    p.add_argument("--adaptive", action="store_true", help="with --student: the adaptive copilot (alpha per step, --alpha its cap)")
+    p.add_argument("--adaptive_rule", default=None, metavar="NAME=V,...", help="with --adaptive: overrides of its rule's constants")
+    p.add_argument("--alpha", type=float, default=None, help=f"assistance with --student (default {DEFAULT_ALPHA}, the lander grid's median; "
+                                                              "with --adaptive 1.0, the rule alone)")
     p.add_argument("--alpha_schedule", default=None, help="alpha changes by recorded row, e.g. 0:0.3,400:0.5")
     p.add_argument("--seed", type=int, default=0, help="pipeline seed of the 'play' episode stream (default 0)")
     p.add_argument("--first_episode", type=int, default=0, help="first episode k of that stream (default 0)")
@@ -128,18 +132,21 @@ def main(args: Sequence[str] | None = None) -> Path:
         human = ScriptedHumanSettings(ns.reaction_steps, ns.key_threshold)
     except ValueError as err:
         raise SystemExit(f"scripted_human: {err}") from None
-    copilot = None
+    copilot, record = None, None
+    if ns.adaptive and not ns.student:
+        raise SystemExit("scripted_human: --adaptive needs --student <checkpoint>")
     if ns.student:
-        from csa_lightning.copilots.csa import CSACopilot
+        from csa_lightning.copilots.adaptive import AdaptiveRule
 
         try:
-            copilot = CSACopilot.from_checkpoint(ns.student, dagger=ns.dagger)
+            copilot, record = session_copilot(ns.student, ns.dagger, ns.adaptive, AdaptiveRule.parse_overrides(ns.adaptive_rule))
         except (FileNotFoundError, ValueError) as err:
             raise SystemExit(f"--student: {err}") from None
     ensure_writable(Path(ns.out).absolute().parent, "session folder")
     env_kwargs = {"max_episode_steps": ns.max_episode_steps} if ns.max_episode_steps else {}
-    meta = {"copilot": None if copilot is None else checkpoint_record(ns.student, copilot.name, ns.dagger)}
-    path = record_scripted_session(ns.out, ns.episodes, human, copilot, ns.alpha if copilot else 0.0, parse_schedule(ns.alpha_schedule),
+    meta = {"copilot": record}
+    alpha = starting_alpha(ns.alpha, ns.adaptive, DEFAULT_ALPHA)
+    path = record_scripted_session(ns.out, ns.episodes, human, copilot, alpha if copilot else 0.0, parse_schedule(ns.alpha_schedule),
                                    ns.seed, ns.first_episode, env_kwargs, metadata=meta)
     print(f"scripted session -> {path}")
     return path

@@ -35,7 +35,8 @@ from csa_lightning.atomic import atomic_directory, atomic_write_json
 from csa_lightning.versions import library_versions
 
 KIND = "csa_play_session"
-SESSION_FORMAT = 1
+SESSION_FORMAT = 2  # 2 added applied_alpha (the adaptive copilots' per-step alpha)
+READABLE_FORMATS = (1, 2)  # format 1 is read with applied_alpha derived from the setting (`_upgrade`)
 METADATA = "metadata.json"
 OUTCOMES = ("success", "crash", "timeout", "landed_off_pad")  # the lander's (envs/lander.py OUTCOME_KEYS)
 ABORTED = "aborted"  # the pilot restarted or quit mid-episode
@@ -48,7 +49,8 @@ STEP_FIELDS: dict[str, tuple[torch.dtype, str | None]] = {
     "copilot_action": (torch.float32, "action"),  # == pilot_action while the copilot is off or alpha == 0
     "action": (torch.float32, "action"),  # executed
     "next_observation": (torch.float32, "state"),  # stored as ("next", "observation")
-    "alpha": (torch.float32, None),  # the assistance setting (also while the copilot is off)
+    "alpha": (torch.float32, None),  # the assistance setting (also while the copilot is off); an adaptive copilot's cap
+    "applied_alpha": (torch.float32, None),  # the alpha the copilot applied: the setting, an adaptive copilot's choice; 0 unassisted
     "sigma": (torch.float32, None),  # copilot.sigma(alpha); 0 without a copilot
     "copilot_on": (torch.bool, None),
     "copilot_ms": (torch.float32, None),  # wall time of copilot.act; 0 when not called
@@ -84,6 +86,7 @@ class StepRecord:
     action: np.ndarray
     next_observation: np.ndarray
     alpha: float
+    applied_alpha: float
     sigma: float
     copilot_on: bool
     copilot_ms: float
@@ -227,8 +230,8 @@ def read_session_metadata(path: str | os.PathLike) -> dict[str, Any]:
         raise _fail(root, f"{meta} is not valid JSON ({err})") from None
     if not isinstance(content, dict) or content.get("kind") != KIND:
         raise _fail(root, f"{meta} does not describe a play session (kind {content.get('kind') if isinstance(content, dict) else None!r}, expected {KIND!r})")
-    if content.get("format") != SESSION_FORMAT:
-        raise _fail(root, f"it has format {content.get('format')!r}; this version reads format {SESSION_FORMAT}")
+    if content.get("format") not in READABLE_FORMATS:
+        raise _fail(root, f"it has format {content.get('format')!r}; this version reads formats {list(READABLE_FORMATS)}")
     return content
 
 
@@ -244,9 +247,20 @@ def load_session(path: str | os.PathLike) -> Session:
         data = TensorDict.load_memmap(str(tensors), allow_pickle=False)
     except Exception as err:  # noqa: BLE001 - any failure to read is the same user-facing problem
         raise _fail(root, f"its tensors cannot be read ({type(err).__name__})") from None
+    if metadata["format"] == 1:
+        data = _upgrade(data)
     _check_fields(root, data, metadata)
     _check_episodes(root, metadata)
     return Session(root, data, metadata)
+
+
+def _upgrade(data: TensorDict) -> TensorDict:
+    """A format-1 session (before the adaptive copilots flew) in memory as format 2: only fixed-alpha copilots
+    recorded format 1, so the applied alpha is the setting wherever the copilot was on, else 0."""
+    if "applied_alpha" in data.keys():
+        return data
+    alpha, on = data["alpha"], data["copilot_on"]
+    return data.set("applied_alpha", torch.where(on, alpha, torch.zeros_like(alpha)).to(torch.float32))
 
 
 def _check_file_sizes(root: Path, folder: Path) -> None:
@@ -295,5 +309,5 @@ def _check_episodes(root: Path, metadata: Mapping[str, Any]) -> None:
         raise _fail(root, f"its episodes cover {row} rows but num_transitions is {metadata.get('num_transitions')}")
 
 
-__all__ = ["ABORTED", "KIND", "checkpoint_record", "OUTCOMES", "STEP_FIELDS", "Session", "SessionError", "SessionRecorder", "StepRecord",
+__all__ = ["ABORTED", "KIND", "READABLE_FORMATS", "SESSION_FORMAT", "checkpoint_record", "OUTCOMES", "STEP_FIELDS", "Session", "SessionError", "SessionRecorder", "StepRecord",
            "load_session", "read_session_metadata"]
