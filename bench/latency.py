@@ -16,6 +16,10 @@ Implementations of csa / csa-dagger (one student call at alpha):
 * onnxruntime: `csa_lightning.runtime.OnnxCopilot` on the exported graph (`FoldedCSA.forward`, sigma an
   input: every alpha), one intra-op thread; batch 1 through preallocated io_binding buffers;
 * onnxruntime_fixed_alpha: the same, exported with `--alpha` (the sigma-only part computed at export).
+csa-adaptive / csa-dagger-adaptive (`AdaptiveCSACopilot`, the method's rule alone: cap 1) over the eager and
+TorchScript copilots, and their `export --adaptive` graph under `OnnxCopilot` (the rule in numpy): a probe
+call and a call at each row's chosen level (with random weights and inputs, the levels are not a trained
+student's; `--student` gives real ones).
 The EDM teacher (Heun from sigma(alpha), eager) and DDPM at the paper's NFE (Table 1: k = 24 of K = 50)
 are timed in the same run; DDPM also with its epsilon net traced and frozen (`torchscript`), so the
 ratio DDPM / CSA compares each at its best implementation. `diagnostics` splits CSA's batch-1 time
@@ -42,6 +46,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from csa_lightning.copilots import CSA_ADAPTIVE, OWN_ALPHAS  # noqa: E402
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule  # noqa: E402
 from csa_lightning.copilots.base import Copilot  # noqa: E402
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.copilots.ddpm import DDPMCopilot  # noqa: E402
@@ -123,6 +129,15 @@ def build_copilots(args, onnx_dir: str) -> tuple[dict[str, dict[str, tuple[Any, 
             export_copilot(eager, fixed, alpha=args.alpha)
             impls["onnxruntime_fixed_alpha"] = (OnnxCopilot(fixed, threads=args.threads), args.alpha)
         out[name] = impls
+        if not args.no_adaptive:  # its rule alone (cap 1, copilots.OWN_ALPHAS): the probe and the chosen level's call
+            rule, cap = AdaptiveRule(), max(OWN_ALPHAS[CSA_ADAPTIVE])
+            adaptive = {impl: (AdaptiveCSACopilot(c, rule), cap) for impl, (c, _) in impls.items() if impl in ("eager", "torchscript")}
+            if "onnxruntime" in impls:
+                path = os.path.join(onnx_dir, f"{name}-adaptive.onnx")
+                export_copilot(eager, path, rule=rule)
+                adaptive["onnxruntime"] = (OnnxCopilot(path, threads=args.threads), cap)
+            out[f"{name}-adaptive"] = adaptive
+            source[f"{name}-adaptive"] = source[name]
     if args.teacher:
         tc = TeacherCopilot.from_checkpoint(args.teacher, forward_path=args.forward, dagger=False, steps=args.teacher_steps, device=dev)
         source["edm-teacher"] = args.teacher
@@ -258,6 +273,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (and onnxruntime's)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX Runtime rows")
+    p.add_argument("--no-adaptive", action="store_true", help="skip the adaptive copilots (csa-adaptive, csa-dagger-adaptive)")
     p.add_argument("--no-diagnostics", action="store_true")
     p.add_argument("--out", help="also write the JSON here")
     args = p.parse_args()

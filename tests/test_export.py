@@ -227,15 +227,16 @@ def test_export_errors_name_what_to_fix(exported, tmp_path):
         OnnxCopilot(tmp_path / "missing.onnx")
 
 
-def test_the_runtime_imports_no_torch(exported):
+def test_the_runtime_imports_no_torch(exported, exported_adaptive):
     code = (
         "import sys\n"
         "import numpy as np\n"
         "import csa_lightning.runtime as runtime\n"
         "assert 'torch' not in sys.modules and 'onnxruntime' not in sys.modules, 'import'\n"
-        f"c = runtime.OnnxCopilot({exported[1]['csa-dagger']!r})\n"
-        "out = c.act(np.zeros(4, np.float32), np.zeros(2, np.float32), 0.5)\n"
-        "assert np.isfinite(out).all()\n"
+        f"for path in ({exported[1]['csa-dagger']!r}, {exported_adaptive[1]['csa-dagger-adaptive']!r}):\n"
+        "    c = runtime.OnnxCopilot(path)\n"
+        "    out = c.act(np.zeros((3, 4), np.float32), np.full((3, 2), 0.7, np.float32), 0.5)\n"
+        "    assert np.isfinite(out).all()\n"
         "leaked = sorted(m for m in sys.modules if m == 'torch' or m.startswith(('torch.', 'lightning')))\n"
         "assert not leaked, leaked\n"
         "print('ok')\n"
@@ -268,3 +269,82 @@ def test_export_writes_valid_onnx_with_metadata_props(exported):
     assert {"csa.format", "csa.state_dim", "csa.action_low", "csa.sigma", "csa.config_sha256", "csa.versions"} <= set(props)
     assert json.loads(props["csa.state_dim"]) == 4
     assert [i.name for i in model.graph.input] == ["state", "user_action", "sigma"]
+
+
+# --- the adaptive copilot's export (issue 14) ----------------------------------------------------
+ADAPTIVE_CAPS = [1.0, 0.5, 0.2]
+
+
+@pytest.fixture(scope="module")
+def exported_adaptive(exported):
+    ckpts, _ = exported
+    root = Path(ckpts["student"]).parent
+    paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
+             "gain1": str(root / "gain1.onnx")}
+    run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
+    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
+    export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
+    return ckpts, paths
+
+
+@pytest.mark.parametrize("name", ["csa-adaptive", "csa-dagger-adaptive"])
+def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name):
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+
+    ckpts, paths = exported_adaptive
+    runtime = OnnxCopilot(paths[name])
+    assert runtime.name == name and runtime.nfe(0.5) == 2 and runtime.nfe(0.0) == 0
+    dagger = name == "csa-dagger-adaptive"
+    state, action = sample_inputs(torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES, seed=5)
+    for scripted in (True, False):
+        reference = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], dagger=dagger, scripted=scripted)
+        for cap in ADAPTIVE_CAPS:
+            out, expected = runtime.act(state, action, cap), reference.act(state, action, cap)
+            chosen, torch_alpha = runtime.last_alpha, reference.last_choice.alpha.numpy()
+            assert ((chosen >= 0) & (chosen <= cap)).all() and len(np.unique(chosen)) > 1
+            same = chosen == torch_alpha
+            assert same.mean() >= 0.999, f"{name} cap {cap}: {int((~same).sum())} rows at another level"
+            assert float(np.abs(out[same] - expected[same]).max()) <= ATOL
+    one = np.stack([runtime.act(s, a, 1.0) for s, a in zip(state[:20], action[:20])])  # batch 1 takes the io_binding path
+    np.testing.assert_allclose(one, runtime.act(state[:20], action[:20], 1.0), atol=1e-6)
+    np.testing.assert_array_equal(runtime.act(state, action, 0.0), action)
+
+
+def test_adaptive_export_carries_its_rule(exported_adaptive):
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+
+    ckpts, paths = exported_adaptive
+    default, gain1 = OnnxCopilot(paths["csa-adaptive"]).metadata, OnnxCopilot(paths["gain1"]).metadata
+    assert default["adaptive"] == AdaptiveCSACopilot.from_checkpoint(ckpts["student"]).table()
+    assert default["adaptive"]["rule"] == AdaptiveRule().to_dict() and gain1["adaptive"]["rule"]["gain"] == 1.0
+    assert gain1["adaptive"]["thresholds"] != default["adaptive"]["thresholds"]
+    check = default["export_check"]["adaptive"]
+    assert check["max_abs_error"] <= ATOL and set(check["rows_at_another_level"]) == {"1", "0.3"}
+    assert OnnxCopilot(exported_adaptive[1]["csa-adaptive"]).metadata["alpha"] is None
+    assert OnnxCopilot(str(Path(paths["csa-adaptive"]).with_name("csa.onnx"))).adaptive is None  # plain exports stay plain
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--adaptive", "--alpha", "0.5"], "cannot be exported for one alpha"),
+    (["--adaptive_rule", "gain=1"], "add --adaptive"),
+    (["--adaptive", "--adaptive_rule", "gian=1"], r"unknown constant\(s\) \['gian'\]"),
+    (["--adaptive", "--adaptive_rule", "alpha_min=2"], r"alpha_min must be a number in \[0, 1\]"),
+])
+def test_adaptive_export_refuses_what_cannot_work(exported, tmp_path, flags, match):
+    out = tmp_path / "x.onnx"
+    with pytest.raises(SystemExit, match=match):
+        export_main(["--checkpoint", exported[0]["student"], *flags, "--out", str(out)])
+    assert not out.exists()
+
+
+def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path):
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(exported_adaptive[1]["csa-adaptive"])
+    for prop in model.metadata_props:
+        if prop.key == "csa.adaptive":
+            table = json.loads(prop.value)
+            prop.value = json.dumps({**table, "levels": table["levels"][:-1]})
+    path = tmp_path / "damaged.onnx"
+    onnx.save(model, path)
+    with pytest.raises(ValueError, match="inconsistent csa.adaptive table.*export --adaptive"):
+        OnnxCopilot(path)

@@ -244,6 +244,12 @@ class AdaptiveCSACopilot(Copilot):
             return probe
         return self.csa.act_given_intent(state, user_action, alpha, intent)
 
+    def table(self) -> dict[str, Any]:
+        """The rule as the torch-free runtime applies it (`csa_lightning.runtime.adaptive.AdaptiveTable`, the
+        export's `csa.adaptive`): this copilot's own lookup and scale, so that the runtime recomputes nothing."""
+        return {"rule": self.rule.to_dict(), "probe_alpha": self.rule.probe_alpha, "thresholds": self._thresholds.tolist(),
+                "levels": self._levels.tolist(), "scale": self._scale.tolist()}
+
     def sigma(self, alpha: float) -> float:
         """The noise level CSA denoises from at `alpha` (the student's schedule): the cap's, or a chosen level's."""
         return self.csa.sigma(alpha)

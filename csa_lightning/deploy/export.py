@@ -18,12 +18,18 @@ The price: the graph recomputes what depends on sigma alone (c_skip, c_out, c_in
 constants computed at export (inputs state and user_action only; ~24 nodes: act() ~1.4x faster at batch 1,
 bench/latency.py); the runtime then refuses any other alpha but 0.
 
+`--adaptive` (`csa-adaptive`, with `--dagger` `csa-dagger-adaptive`; `--adaptive_rule NAME=V,...` overrides
+its constants as `evaluate` does) exports the same sigma-input graph plus the rule's table
+(`csa.adaptive`: `AdaptiveCSACopilot.table`, the probe level, sigma_hat's bucket thresholds and levels,
+the action scale), which `OnnxCopilot` applies in numpy (`csa_lightning.runtime.adaptive`): the probe call,
+then one call per chosen level, the `alpha` of `act` being the cap, as in torch.
+
 Metadata (ONNX metadata_props, keys `csa.*`, JSON values): format, copilot name, state / action dims,
 action bounds (null: unbounded), the normaliser statistics (the data's range), the sigma schedule,
 the SHA-256 of the training config (hyper-parameters and checkpoint metadata) and of the checkpoint
 file, library versions, and the export check: the exported graph against the torch copilot's eager
 path on inputs drawn from the normaliser's range (`--atol`, default 1e-5; the file is not written if
-it fails).
+it fails); for `--adaptive` also the runtime's rule against the torch adaptive copilot (`check_adaptive`).
 """
 
 from __future__ import annotations
@@ -45,8 +51,10 @@ import torch
 
 from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_bytes
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
+from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
 from csa_lightning.runtime.onnx_copilot import FORMAT, METADATA_PREFIX
 from csa_lightning.versions import library_versions
 
@@ -54,6 +62,11 @@ FORMATS = ("onnx",)
 DEFAULT_ATOL = 1e-5  # issue 12: max |onnx - torch| <= 1e-5 over the data's range
 CHECK_ALPHAS = (0.1, 0.5, 20 / 29, 1.0)  # 20/29: the public CSA code's level 9 of 30 (edm.alpha_to_sigma)
 CHECK_SAMPLES = 2048
+# the adaptive check's caps: the rule alone (evaluation's default, copilots.OWN_ALPHAS) and a cap that binds
+ADAPTIVE_CHECK_CAPS = (1.0, 0.3)
+# Rows whose sigma_hat lies within float32 rounding of a bucket threshold may take the neighbouring level in
+# onnxruntime and in torch (both right, the probe differing by ~1e-7); at most this share may, or the check fails.
+MAX_LEVEL_DISAGREEMENT = 1e-3
 STATE_SPREAD = 3.0  # states drawn within mean +- 3 std of the training data
 EXPORT_BATCH = 2  # example batch for tracing: not 1, which torch.export would specialise
 DEPLOY_PACKAGES = ("onnx", "onnxruntime", "onnxscript")
@@ -167,6 +180,38 @@ def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Se
     return {"max_abs_error": worst, "per_alpha": errors, "samples": samples, "atol": atol, "reference": reference}
 
 
+def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float, samples: int = CHECK_SAMPLES) -> dict[str, Any]:
+    """The runtime's adaptive rule over the exported graph against the torch adaptive copilot (eager), per cap
+    (ADAPTIVE_CHECK_CAPS) on `samples` inputs from the data's range: the rows' chosen alphas must agree (but for
+    at most MAX_LEVEL_DISAGREEMENT of rows at a bucket's edge) and, where they do, the actions to `atol`."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    csa = adaptive.csa
+
+    def call(state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
+        return session.run(list(OUTPUT_NAMES), {"state": state, "user_action": user_action, "sigma": np.array([csa.sigma(alpha)], np.float32)})[0]
+
+    table = AdaptiveTable.from_metadata(adaptive.table(), adaptive.action_dim)
+    state, action = sample_inputs(csa.normalizer.stats(), samples, seed=13)
+    errors, disagree = {}, {}
+    for cap in ADAPTIVE_CHECK_CAPS:
+        reference = adaptive.act(state, action, cap)
+        expected = adaptive.last_choice.alpha.numpy()
+        out, chosen = adaptive_act(call, table, state, action, cap)
+        same = chosen == expected
+        disagree[f"{cap:g}"] = int((~same).sum())
+        errors[f"{cap:g}"] = float(np.abs(out[same] - reference[same]).max()) if same.any() else 0.0
+    worst, share = max(errors.values()), max(disagree.values()) / samples
+    if not worst <= atol or share > MAX_LEVEL_DISAGREEMENT:
+        raise ValueError(f"the exported adaptive copilot differs from the torch one: max |onnx - torch| {worst:.3g} (atol {atol:g}), "
+                         f"rows at another level {disagree} of {samples} (at most {MAX_LEVEL_DISAGREEMENT:g}); not written")
+    return {"max_abs_error": worst, "per_cap": errors, "rows_at_another_level": disagree, "samples": samples, "atol": atol,
+            "reference": f"AdaptiveCSACopilot over CSACopilot eager ({adaptive.name})"}
+
+
 def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], checkpoint: Mapping[str, Any] | None = None,
                     checkpoint_path: str | None = None, alpha: float | None = None) -> dict[str, Any]:
     """What goes into metadata_props (keys get the `csa.` prefix, values are JSON); the checkpoint
@@ -180,6 +225,7 @@ def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], c
         "state_dim": copilot.state_dim,
         "action_dim": copilot.action_dim,
         "alpha": alpha,  # null: any alpha (sigma is an input); a number: the only alpha (and 0) this graph serves
+        "adaptive": None,  # export --adaptive: the rule's table (AdaptiveCSACopilot.table), which the runtime applies
         "action_low": n.action_low.tolist(),
         "action_high": n.action_high.tolist(),
         "normalizer": n.stats(),
@@ -204,39 +250,48 @@ def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], c
 
 def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | None = None, atol: float = DEFAULT_ATOL,
                    checkpoint: Mapping[str, Any] | None = None, checkpoint_path: str | None = None,
-                   alpha: float | None = None) -> dict[str, Any]:
-    """Export `copilot` (for every alpha, or for `alpha` only), check it against its torch eager path,
-    attach the metadata and write `out` atomically (nothing is written if the check fails); returns the metadata."""
+                   alpha: float | None = None, rule: AdaptiveRule | None = None) -> dict[str, Any]:
+    """Export `copilot` (for every alpha, for `alpha` only, or with `rule` as its adaptive form), check it against
+    its torch eager path, attach the metadata and write `out` atomically (nothing is written if a check fails);
+    returns the metadata."""
     import onnx
 
     if alpha is not None and not 0.0 < alpha <= 1.0:
         raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
+    if alpha is not None and rule is not None:
+        raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
     model = to_onnx(copilot, opset, alpha)
     check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha)
+    adaptive = AdaptiveCSACopilot(copilot, rule) if rule is not None else None
+    if adaptive is not None:
+        check = {**check, "adaptive": check_adaptive(model.SerializeToString(), adaptive, atol)}
     version = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), opset)
     meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha)
+    if adaptive is not None:
+        meta.update(copilot=adaptive.name, adaptive=adaptive.table())
     del model.metadata_props[:]
     for key, value in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = METADATA_PREFIX + key, _json(value)
     inputs = "state, user_action, sigma" if alpha is None else f"state, user_action; alpha = {alpha:g}"
-    model.doc_string = f"csa_lightning {copilot.name} copilot: ({inputs}) -> action; see metadata csa.*"
+    model.doc_string = f"csa_lightning {meta['copilot']} copilot: ({inputs}) -> action; see metadata csa.*"
     onnx.checker.check_model(model)
     atomic_write_bytes(out, model.SerializeToString())
     return meta
 
 
 def export_onnx(checkpoint_path: str | os.PathLike, out: str | os.PathLike, dagger: bool = False, opset: int | None = None,
-                atol: float = DEFAULT_ATOL, alpha: float | None = None) -> dict[str, Any]:
-    """A student checkpoint (CSA, or CSA-dagger with `dagger`) as an ONNX file; returns its metadata."""
+                atol: float = DEFAULT_ATOL, alpha: float | None = None, rule: AdaptiveRule | None = None) -> dict[str, Any]:
+    """A student checkpoint (CSA, or CSA-dagger with `dagger`; their adaptive forms with `rule`) as an ONNX file;
+    returns its metadata."""
     path = os.fspath(checkpoint_path)
     copilot, checkpoint = load_copilot(path, dagger)
-    return export_copilot(copilot, out, opset, atol, checkpoint, path, alpha)
+    return export_copilot(copilot, out, opset, atol, checkpoint, path, alpha, rule)
 
 
-def default_out(checkpoint: str, dagger: bool) -> str:
+def default_out(checkpoint: str, dagger: bool, adaptive: bool = False) -> str:
     p = Path(checkpoint)
-    return str(p.with_name(p.stem + ("-dagger" if dagger else "") + ".onnx"))
+    return str(p.with_name(p.stem + ("-dagger" if dagger else "") + ("-adaptive" if adaptive else "") + ".onnx"))
 
 
 def parser() -> argparse.ArgumentParser:
@@ -250,6 +305,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default: torch.onnx's; >= 17 for LayerNormalization)")
     p.add_argument("--alpha", type=float, default=None,
                    help="export for this one alpha in (0, 1] (constants folded in: act() ~1.4x faster at batch 1); default: every alpha")
+    p.add_argument("--adaptive", action="store_true", help="the adaptive copilot: its rule's table goes into the metadata, "
+                                                            "the runtime picks alpha per row (the alpha of act: its cap)")
+    p.add_argument("--adaptive_rule", default=None, metavar="NAME=V,...", help="with --adaptive: overrides of its rule's constants, e.g. gain=1")
     p.add_argument("--atol", type=float, default=DEFAULT_ATOL, help="max |onnx - torch| allowed by the export check (default 1e-5)")
     return p
 
@@ -262,12 +320,17 @@ def main(args: Sequence[str] | None = None) -> None:
     dagger = ns.dagger or ns.joint
     if ns.opset is not None and ns.opset < 17:
         raise SystemExit(f"--opset {ns.opset}: the graph uses LayerNormalization, which needs opset >= 17")
-    out = ns.out or default_out(ns.checkpoint, dagger)
+    if ns.adaptive_rule and not ns.adaptive:
+        raise SystemExit("export: --adaptive_rule is for the adaptive copilot: add --adaptive, or drop --adaptive_rule")
+    out = ns.out or default_out(ns.checkpoint, dagger, ns.adaptive)
     try:
-        meta = export_onnx(ns.checkpoint, out, dagger=dagger, opset=ns.opset, atol=ns.atol, alpha=ns.alpha)
+        rule = AdaptiveRule.from_settings(AdaptiveRule.parse_overrides(ns.adaptive_rule)) if ns.adaptive else None
+        meta = export_onnx(ns.checkpoint, out, dagger=dagger, opset=ns.opset, atol=ns.atol, alpha=ns.alpha, rule=rule)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"export: {err}") from None
     check = meta["export_check"]
     served = "every alpha" if meta["alpha"] is None else f"alpha {meta['alpha']:g} only"
+    if meta.get("adaptive") is not None:
+        served = f"alpha chosen per row (the alpha of act: its cap; rule {meta['adaptive']['rule']})"
     print(f"wrote {out}: {meta['copilot']} for {served} (state {meta['state_dim']}, action {meta['action_dim']}, opset {meta['opset']}), "
           f"max |onnx - torch| = {check['max_abs_error']:.2g} over {check['samples']} inputs x {len(check['per_alpha'])} alphas")

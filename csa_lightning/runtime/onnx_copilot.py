@@ -5,6 +5,8 @@ student and, for CSA-dagger, the forward model; its inputs are state [B, S], use
 sigma [1], and its metadata (ONNX metadata_props, keys `csa.*`) the dims, the action bounds and the
 Karras schedule that maps alpha to sigma. Input checks, the alpha = 0 identity and the output check
 are `csa_lightning.validation.guarded_act`, the very code `Copilot.act` runs on numpy inputs.
+A graph exported with `--adaptive` carries the adaptive rule's table (`csa.adaptive`): `act` then
+picks each row's alpha (`csa_lightning.runtime.adaptive`), the `alpha` given being its cap.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from csa_lightning import validation
 from csa_lightning.diffusion.schedule import alpha_to_sigma  # the torch-free home of edm.alpha_to_sigma's formula
+from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
 
 METADATA_PREFIX = "csa."
 FORMAT = 1  # csa.format written by csa_lightning.deploy.export
@@ -83,6 +86,10 @@ class OnnxCopilot:
         schedule = m["sigma"]
         self.sigma_min, self.sigma_max, self.rho = float(schedule["sigma_min"]), float(schedule["sigma_max"]), float(schedule["rho"])
         self.fixed_alpha: float | None = None if m.get("alpha") is None else float(m["alpha"])  # export --alpha
+        # export --adaptive: the rule's table; `last_alpha` is the per-row alpha of the latest call (for logs)
+        self.adaptive: AdaptiveTable | None = None if m.get("adaptive") is None else AdaptiveTable.from_metadata(
+            m["adaptive"], self.action_dim, repr(self.path))
+        self.last_alpha: np.ndarray | None = None
         self._lock = threading.Lock()
         self._binding = self._bind_batch_one() if io_binding else None
 
@@ -107,7 +114,15 @@ class OnnxCopilot:
         return validation.guarded_act(self._run, state, user_action, alpha, self.state_dim, self.action_dim, self.name)
 
     def _run(self, state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
-        """One graph call on validated float32 [B, S], [B, A] (the `validation.ArrayAct` of `act`)."""
+        """The copilot on validated float32 [B, S], [B, A] (the `validation.ArrayAct` of `act`): one graph call,
+        or for an adaptive export the probe and a call per chosen level."""
+        if self.adaptive is None:
+            return self.call(state, user_action, alpha)
+        out, self.last_alpha = adaptive_act(self.call, self.adaptive, state, user_action, alpha)
+        return out
+
+    def call(self, state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
+        """One graph call at `alpha` (> 0) on validated float32 [B, S], [B, A]."""
         fixed = self.fixed_alpha is not None
         if fixed and not math.isclose(alpha, self.fixed_alpha, rel_tol=1e-6):
             raise ValueError(
@@ -128,12 +143,12 @@ class OnnxCopilot:
         return self.session.run(("action",), feeds)[0]
 
     def nfe(self, alpha: float) -> int:
-        """Student calls per `act` (the paper's NFE column): one, none at alpha = 0."""
-        return 0 if alpha == 0 else 1
+        """Student calls per `act` (the paper's NFE column): one (at most two, adaptive), none at alpha = 0."""
+        return 0 if alpha == 0 else (2 if self.adaptive is not None else 1)
 
     def extra_calls(self, alpha: float) -> int:
-        """Forward-model calls per `act` (CSA-dagger)."""
-        return int(self.dagger and alpha > 0)
+        """Forward-model calls per `act` (CSA-dagger): one per graph call (the graph holds the forward model)."""
+        return self.nfe(alpha) if self.dagger else 0
 
     def __repr__(self) -> str:
         return f"OnnxCopilot({self.path!r}, {self.name}, state_dim={self.state_dim}, action_dim={self.action_dim})"
