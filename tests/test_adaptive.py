@@ -245,3 +245,33 @@ def test_the_rule_is_set_from_a_config_or_the_command_line():
     assert plan_from_settings(task, 0, {}, {"out_dir": "x", "adaptive_rule": {"gain": 0.7}}).adaptive_rule == {"gain": 0.7}
     with pytest.raises(SystemExit, match="conf.yaml: evaluate: adaptive_rule: unknown"):
         plan_from_settings(task, 0, {}, {"out_dir": "x", "adaptive_rule": {"gian": 0.7}}, where="conf.yaml: evaluate")
+
+
+def test_the_rollout_callback_rolls_the_adaptive_copilots_without_changing_its_score(ckpts):
+    """`RolloutCallback(adaptive=True)`: both adaptive forms of the live weights at their own cap; a constant
+    rule reproduces the fixed CSA rows exactly, and the checkpoint score is fixed CSA's either way."""
+    from types import SimpleNamespace
+
+    from csa_lightning.callbacks import RolloutCallback
+    from csa_lightning.callbacks.rollout import SCORE
+
+    module = SimpleNamespace(forward_model=object(),
+                             as_copilot=lambda dagger=False: CSACopilot.from_checkpoint(ckpts["student"], dagger=dagger, scripted=False))
+    trainer = SimpleNamespace(datamodule=SimpleNamespace(metadata={"env": "lander", "expert": "heuristic"}))
+    common = dict(pilots={"noisy": 0.3}, alphas=[0.3], episodes=3, env_kwargs={"max_episode_steps": 60}, video=False, seed=5)
+    runs = {}
+    for label, kwargs in (("off", {}), ("method", {"adaptive": True}), ("constant", {"adaptive": True, "adaptive_rule": {"alpha_min": 0.3, "alpha_max": 0.3}})):
+        cb = RolloutCallback(**common, **kwargs)
+        cb.setup(trainer, None, "fit")
+        runs[label] = cb.run(module)
+    off, method, constant = runs["off"], runs["method"], runs["constant"]
+    assert not any("adaptive" in k for k in off)
+    assert method[SCORE] == off[SCORE] == constant[SCORE]
+    for variant in ("csa", "csa-dagger"):
+        for key in ("success", "crash", "action_deviation"):
+            assert f"rollout/noisy/{variant}-adaptive/{key}" in method
+            assert constant[f"rollout/noisy/{variant}-adaptive/{key}"] == off[f"rollout/noisy/{variant}/alpha_0.3/{key}"]
+    with pytest.raises(ValueError, match="adaptive is false"):
+        RolloutCallback(adaptive_rule={"gain": 1.0})
+    with pytest.raises(ValueError, match="unknown constant"):
+        RolloutCallback(adaptive=True, adaptive_rule={"gian": 1.0})

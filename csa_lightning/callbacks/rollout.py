@@ -10,6 +10,12 @@ nothing renders without a GPU): every `video_every`-th validation logs one rende
 pilot and alpha, flown with CSA (CSA-dagger if only that runs), with the pilot's and the copilot's
 action arrows, to TensorBoard (`video/<pilot>/<variant>/alpha_<a>`; an animated GIF, or a frame
 strip for loggers without a file writer). The episode is the callback stream's first.
+
+`adaptive=True` also rolls each variant's adaptive form (`csa-adaptive`, `csa-dagger-adaptive`: alpha
+chosen per step by `AdaptiveRule`, `adaptive_rule` overriding its constants, at its own cap
+`copilots.OWN_ALPHAS`, i.e. the rule alone) on the same episodes and logs
+`rollout/<pilot>/<variant>-adaptive/{success,crash,action_deviation}`; the checkpoint score
+stays fixed CSA's, so turning it on never changes which checkpoint is kept.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 
-from csa_lightning.copilots import CSA, CSA_DAGGER
+from csa_lightning.copilots import CSA, CSA_DAGGER, OWN_ALPHAS
 from csa_lightning.envs import make_batched_env
 from csa_lightning.evaluation.rollout import rollout
 from csa_lightning.experts import make_expert
@@ -51,6 +57,8 @@ class RolloutCallback(Callback):
         video_max_steps: int = 400,  # 8 s at 50 FPS: the heuristic lands in ~250-400 steps; a hovering copilot is cut there
         video_stride: int = 2,  # render every 2nd step: 25 FPS, real time, half the encoding
         video_scale: float = 0.5,  # 300 x 200 frames: ~0.3 MB per GIF in the event file
+        adaptive: bool = False,  # also roll the adaptive copilots (one more rollout per pilot and variant; off: the demo's time)
+        adaptive_rule: Mapping[str, float] | None = None,  # overrides of AdaptiveRule's constants (none: the method's)
     ) -> None:
         super().__init__()
         self.env_name, self.expert_name = env, expert
@@ -70,6 +78,10 @@ class RolloutCallback(Callback):
         self.video_stride, self.video_scale = int(video_stride), float(video_scale)
         self._video_env = None
         self._validations = 0
+        if adaptive_rule and not adaptive:
+            raise ValueError("RolloutCallback.adaptive_rule is set but adaptive is false: set adaptive: true, or drop adaptive_rule")
+        self.adaptive = bool(adaptive)
+        self.adaptive_rule = _rule(adaptive_rule) if self.adaptive else None  # checked now, not at the first validation
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         """Fill what the config left out from the datamodule's task record (the pipeline's task)."""
@@ -155,11 +167,21 @@ class RolloutCallback(Callback):
                     successes.append(summary["success"])
                 curves.setdefault(pilot_name, {})[variant] = successes
                 metrics[f"rollout/{pilot_name}/{variant}/best_success"] = max(successes)
+                if self.adaptive:
+                    metrics.update(self._adaptive_metrics(env, pilot, pilot_name, copilot, seeds))
                 if not dagger:
                     best_per_pilot.append(max(successes))
         metrics[SCORE] = float(np.mean(best_per_pilot)) if best_per_pilot else 0.0
         self._curves = curves
         return metrics
+
+    def _adaptive_metrics(self, env, pilot, pilot_name: str, copilot, seeds: list[int]) -> dict[str, float]:
+        """The adaptive form of `copilot` (the live weights) at its own cap, on the same episodes."""
+        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+
+        adaptive = AdaptiveCSACopilot(copilot, self.adaptive_rule)
+        summary = rollout(env, pilot, adaptive, max(OWN_ALPHAS[adaptive.name]), seeds, pilot_seed=self.pilot_seed(pilot_name)).summary()
+        return {f"rollout/{pilot_name}/{adaptive.name}/{k}": summary[k] for k in ("success", "crash", "action_deviation")}
 
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking:
@@ -231,3 +253,10 @@ class RolloutCallback(Callback):
                 logged += 1
         pl_module.train(was_training)
         return logged
+
+
+
+def _rule(overrides: Mapping[str, float] | None):
+    from csa_lightning.copilots.adaptive import AdaptiveRule
+
+    return AdaptiveRule.from_settings(overrides)
