@@ -62,20 +62,23 @@ def scripted(tmp_path_factory) -> Path:
     return scripted_human.main(["--out", str(tmp_path_factory.mktemp("scripted") / "session"), "--episodes", "3"])
 
 
-@pytest.fixture(scope="module")
-def played(tmp_path_factory, student) -> dict:
-    """`play` driven headless (SDL's dummy video driver) by scripted key events for FRAMES frames."""
+def play_headless(folder: Path, keys: list, args: list[str]) -> Path:
+    """`play` in `folder`, driven headless (SDL's dummy video driver) by the scripted key events `keys`."""
     from csa_lightning.human import play
 
-    folder = tmp_path_factory.mktemp("play")
-    keys = folder / "keys.json"
-    keys.write_text(json.dumps(KEYS))
+    (folder / "keys.json").write_text(json.dumps(keys))
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SDL_VIDEODRIVER", "dummy")
         mp.setenv("SDL_AUDIODRIVER", "dummy")
-        session = play.main(["--config", CONFIG, "--student", student, "--dagger", "--alpha", "0.3", "--keys", str(keys),
-                             "--max_frames", str(FRAMES), "--out", str(folder / "session"), "--screenshot", str(folder / "shot.png"),
-                             "--screenshot_frame", "230"])
+        return play.main(["--config", CONFIG, "--keys", str(folder / "keys.json"), "--out", str(folder / "session"), *args])
+
+
+@pytest.fixture(scope="module")
+def played(tmp_path_factory, student) -> dict:
+    """`play` with CSA-dagger at alpha 0.3, driven by KEYS for FRAMES frames."""
+    folder = tmp_path_factory.mktemp("play")
+    session = play_headless(folder, KEYS, ["--student", student, "--dagger", "--alpha", "0.3", "--max_frames", str(FRAMES),
+                                           "--screenshot", str(folder / "shot.png"), "--screenshot_frame", "230"])
     return {"session": session, "screenshot": folder / "shot.png", "student": student}
 
 
@@ -332,16 +335,8 @@ ADAPTIVE_KEYS = [{"frame": 0, "type": "down", "key": "up"}, {"frame": 40, "type"
 @pytest.fixture(scope="module")
 def played_adaptive(tmp_path_factory, student) -> Path:
     """`play --adaptive --dagger` headless: csa-dagger-adaptive, the live alpha its cap (from 1.0)."""
-    from csa_lightning.human import play
-
-    folder = tmp_path_factory.mktemp("play_adaptive")
-    keys = folder / "keys.json"
-    keys.write_text(json.dumps(ADAPTIVE_KEYS))
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("SDL_VIDEODRIVER", "dummy")
-        mp.setenv("SDL_AUDIODRIVER", "dummy")
-        return play.main(["--config", CONFIG, "--student", student, "--dagger", "--adaptive", "--adaptive_rule", "gain=1",
-                          "--keys", str(keys), "--max_frames", str(ADAPTIVE_FRAMES), "--out", str(folder / "session")])
+    return play_headless(tmp_path_factory.mktemp("play_adaptive"), ADAPTIVE_KEYS,
+                         ["--student", student, "--dagger", "--adaptive", "--adaptive_rule", "gain=1", "--max_frames", str(ADAPTIVE_FRAMES)])
 
 
 def test_play_adaptive_records_the_alpha_it_chose_under_the_cap(played_adaptive, student):
