@@ -275,3 +275,32 @@ def test_the_rollout_callback_rolls_the_adaptive_copilots_without_changing_its_s
         RolloutCallback(adaptive_rule={"gain": 1.0})
     with pytest.raises(ValueError, match="unknown constant"):
         RolloutCallback(adaptive=True, adaptive_rule={"gian": 1.0})
+
+
+def test_distillation_records_the_probes_error_on_the_experts_actions(tmp_path, ckpts):
+    """Each validation measures the adaptive probe on the data's own (expert) actions; the checkpoint keeps the
+    medians, and they are what the copilot built from that checkpoint measures on the same rows."""
+    import lightning as L
+
+    from csa_lightning.modules import ConsistencyStudent
+    from helpers import RandomTransitions
+
+    class WithValidation(RandomTransitions):
+        def val_dataloader(self):
+            rows = [dict(observation=s, action=a, next_observation=sn) for s, a, sn in zip(self.s[:512], self.a[:512], self.sn[:512])]
+            return torch.utils.data.DataLoader(rows, batch_size=self.batch_size)
+
+    data = WithValidation(8, 2)
+    student = ConsistencyStudent(ckpts["teacher"], ckpts["forward"])
+    assert student.csa_metadata()["probe_error"] is None  # no validation yet
+    trainer = L.Trainer(max_steps=16, logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        num_sanity_val_steps=0)  # 8 batches an epoch: the last validation sees the final weights
+    trainer.fit(student, data)
+    path = tmp_path / "student.ckpt"
+    trainer.save_checkpoint(path)
+    recorded = torch.load(path, weights_only=True)["csa"]["probe_error"]
+    assert recorded["probe_alpha"] == AdaptiveRule().probe_alpha and recorded["rows"] == 512
+    for name, dagger in (("csa-adaptive", False), ("csa-dagger-adaptive", True)):
+        copilot = AdaptiveCSACopilot.from_checkpoint(path, dagger=dagger, scripted=False)
+        sigma_hat = copilot.choose_alpha(data.s[:512], data.a[:512], 1.0).sigma_hat
+        assert recorded[name] == pytest.approx(float(sigma_hat.median()), rel=1e-5) and recorded[name] > 0

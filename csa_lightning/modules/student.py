@@ -99,6 +99,7 @@ class ConsistencyStudent(TransitionModule):
                     f"forward model {forward_checkpoint!r} has dims {self.forward_config} but the teacher has "
                     f"state_dim={self.state_dim}, action_dim={self.action_dim}: train both on the same dataset"
                 )
+        self.probe_error: dict[str, Any] | None = None  # the adaptive probe on the data's expert actions (on_validation_epoch_end)
         grid = edm.karras_sigmas(num_levels, meta["denoiser"]["sigma_min"], meta["denoiser"]["sigma_max"], meta["denoiser"]["rho"])
         self.register_buffer("grid", grid.float(), persistent=False)
 
@@ -173,6 +174,36 @@ class ConsistencyStudent(TransitionModule):
         index = torch.randint(0, self.hparams.num_levels - 1, (bs,), generator=generator, device=self.device)
         loss = self.distillation_loss(action, state, intent, index, noise, self.intent_mask(bs)).mean()
         self.log("val/loss", loss, prog_bar=True, batch_size=bs, sync_dist=True)
+        for name, sigma_hat in self.probe_displacements(batch).items():
+            self._probe_rows.setdefault(name, []).append(sigma_hat)
+
+    def probe_displacements(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """copilot name -> sigma_hat [B] of the adaptive copilots' probe on the expert's own actions (the data's):
+        the displacement the rule reads as noise when there is none (`copilots.adaptive.noise_level`)."""
+        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+
+        out = {}
+        for dagger in (False, True) if self.forward_model is not None else (False,):
+            adaptive = AdaptiveCSACopilot(self.as_copilot(dagger))
+            with torch.no_grad():
+                out[adaptive.name] = adaptive.choose_alpha(batch["observation"].float(), batch["action"].float(), 1.0).sigma_hat
+        return out
+
+    def on_validation_epoch_start(self) -> None:
+        self._probe_rows: dict[str, list[Tensor]] = {}
+
+    def on_validation_epoch_end(self) -> None:
+        """The probe's median displacement on the validation rows' expert actions, per adaptive copilot: logged
+        (`val/probe_error_<copilot>`) and kept in the checkpoint (`csa.probe_error`), with the probe level it holds for."""
+        rows = {name: torch.cat(values) for name, values in self._probe_rows.items() if values}
+        if not rows or self.trainer.sanity_checking:
+            return
+        from csa_lightning.copilots.adaptive import PROBE_ALPHA
+
+        self.probe_error = {"probe_alpha": PROBE_ALPHA, "rows": int(next(iter(rows.values())).numel()),
+                            **{name: float(v.median()) for name, v in rows.items()}}
+        for name, v in rows.items():
+            self.log(f"val/probe_error_{name}", float(v.median()), batch_size=v.numel())
 
     def deployed(self) -> torch.nn.Module:
         return self.target.module if self.hparams.deploy_weights == "target" else self.student
@@ -191,5 +222,6 @@ class ConsistencyStudent(TransitionModule):
         meta["denoiser"] = self.denoiser_config
         meta["forward"] = self.forward_config
         meta["deploy_weights"] = self.hparams.deploy_weights
+        meta["probe_error"] = self.probe_error  # None until a validation has run
         return meta
 
