@@ -39,7 +39,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, noise_level  # noqa: E402
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, noise_level, recorded_probe_error  # noqa: E402
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.pilots import PAPER_EPS, make_pilot  # noqa: E402
 from csa_lightning.seeds import block_seeds  # noqa: E402
@@ -163,16 +163,21 @@ def probe_check(csa: CSACopilot, task: Task, episodes: int, steps: int) -> dict:
     return out
 
 
-def rule_check(student: str, rules: dict[str, dict], config: str | None, pilots: list[str] | None) -> dict:
+def rule_check(student: str, rules: dict[str, dict], config: str | None, pilots: list[str] | None, probe_error: float | None = None) -> dict:
     """Success / crash of each rule (cap 1; both adaptive copilots) on the selection seeds (blocks 0, 1 of the
     "selection" stream, 30 episodes each: the protocol's own units), per pilot and pooled. Without `config`:
-    the lander at the paper's eps (where GAIN was chosen); with one, its task, eps and evaluation settings."""
+    the lander at the paper's eps (where GAIN was chosen); with one, its task, eps and evaluation settings.
+    `probe_error`: the student's, for rules with error_reference (default: the checkpoint's csa.probe_error)."""
     from csa_lightning.evaluation.plan import EvaluationPlan
     from csa_lightning.evaluation.protocol import Unit, UnitRunner
 
     csa = {dagger: CSACopilot.from_checkpoint(student, dagger=dagger) for dagger in (False, True)}
-    copilots = {f"{'csa-dagger' if dagger else 'csa'}-adaptive[{name}]": AdaptiveCSACopilot(csa[dagger], AdaptiveRule.from_settings(rule))
-                for name, rule in rules.items() for dagger in (False, True)}
+
+    def adaptive(dagger: bool, overrides: dict) -> AdaptiveCSACopilot:
+        rule = AdaptiveRule.from_settings(overrides)
+        return AdaptiveCSACopilot(csa[dagger], rule, probe_error or recorded_probe_error(student, rule.probe_alpha))
+
+    copilots = {f"{'csa-dagger' if dagger else 'csa'}-adaptive[{name}]": adaptive(dagger, rule) for name, rule in rules.items() for dagger in (False, True)}
     if config:
         from csa_lightning.pipeline import Pipeline
 
@@ -215,6 +220,8 @@ def main() -> None:
     p.add_argument("--rule-check", default=None, help="rules to compare on the selection seeds, ';'-separated AdaptiveRule "
                                                       "overrides, e.g. 'gain=0.5;alpha_min=0.2;gain=1' (an empty one: the default)")
     p.add_argument("--pilots", default=None, help="comma-separated pilots for --rule-check (default: all of the task's)")
+    p.add_argument("--probe-error", type=float, default=None,
+                   help="the student's probe error for --rule-check rules with error_reference (default: the checkpoint's csa.probe_error)")
     args = p.parse_args()
     torch.set_num_threads(1)
     task = Task("lander", {}, "heuristic", eps=PAPER_EPS["lander"])
@@ -224,7 +231,7 @@ def main() -> None:
         task = Pipeline(args.config).task
     if args.gain_check or args.rule_check:
         rules = parse_rules(args.rule_check) if args.rule_check else {f"gain={g}": {"gain": float(g)} for g in args.gain_check.split(",")}
-        rule_check(args.student, rules, args.config, args.pilots.split(",") if args.pilots else None)
+        rule_check(args.student, rules, args.config, args.pilots.split(",") if args.pilots else None, args.probe_error)
         return
     if args.probe_check:
         print(json.dumps(probe_check(CSACopilot.from_checkpoint(args.student), task, 8, 200), indent=1))

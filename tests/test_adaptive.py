@@ -304,3 +304,24 @@ def test_distillation_records_the_probes_error_on_the_experts_actions(tmp_path, 
         copilot = AdaptiveCSACopilot.from_checkpoint(path, dagger=dagger, scripted=False)
         sigma_hat = copilot.choose_alpha(data.s[:512], data.a[:512], 1.0).sigma_hat
         assert recorded[name] == pytest.approx(float(sigma_hat.median()), rel=1e-5) and recorded[name] > 0
+
+
+def test_error_reference_scales_the_gain_to_the_students_probe_error(csa):
+    """gain * error_reference / e: a student whose probe error is the reference runs the rule as it is, one with half
+    of it runs twice the gain; without a probe error the copilot says what to do."""
+    csa = csa[False]
+    s, a = batch(256, seed=3)
+    plain, doubled = AdaptiveCSACopilot(csa, AdaptiveRule()), AdaptiveCSACopilot(csa, AdaptiveRule(gain=2 * AdaptiveRule().gain))
+    at_reference = AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05), probe_error=0.05)
+    half = AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05), probe_error=0.025)
+    assert at_reference.effective_gain == pytest.approx(plain.effective_gain) and half.effective_gain == pytest.approx(doubled.effective_gain)
+    for left, right in ((at_reference, plain), (half, doubled)):
+        torch.testing.assert_close(left.act(s, a, 1.0), right.act(s, a, 1.0))
+        assert torch.equal(left.last_choice.alpha, right.last_choice.alpha)
+    assert half.table()["effective_gain"] == pytest.approx(2 * AdaptiveRule().gain) and half.table()["probe_error"] == 0.025
+    with pytest.raises(ValueError, match="needs the student's probe error.*re-distil the student"):
+        AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05))
+    with pytest.raises(ValueError, match="error_reference must be a finite number >= 0"):
+        AdaptiveRule(error_reference=-1.0)
+    assert AdaptiveCSACopilot(csa, AdaptiveRule(alpha_min=0.3, alpha_max=0.3,
+                                                error_reference=0.05)).effective_gain == AdaptiveRule().gain  # a constant rule needs no probe

@@ -168,18 +168,26 @@ class RolloutCallback(Callback):
                 curves.setdefault(pilot_name, {})[variant] = successes
                 metrics[f"rollout/{pilot_name}/{variant}/best_success"] = max(successes)
                 if self.adaptive:
-                    metrics.update(self._adaptive_metrics(env, pilot, pilot_name, copilot, seeds))
+                    metrics.update(self._adaptive_metrics(env, pilot, pilot_name, copilot, seeds, self._probe_error(pl_module)))
                 if not dagger:
                     best_per_pilot.append(max(successes))
         metrics[SCORE] = float(np.mean(best_per_pilot)) if best_per_pilot else 0.0
         self._curves = curves
         return metrics
 
-    def _adaptive_metrics(self, env, pilot, pilot_name: str, copilot, seeds: list[int]) -> dict[str, float]:
+    def _probe_error(self, pl_module: L.LightningModule) -> float | None:
+        """The live student's probe error, measured in this validation (`ConsistencyStudent.measured_probe_error`)."""
+        from csa_lightning.copilots import CSA_ADAPTIVE
+
+        measure = getattr(pl_module, "measured_probe_error", None)
+        measured = measure() if callable(measure) else None
+        return measured.get(CSA_ADAPTIVE) if measured and measured["probe_alpha"] == self.adaptive_rule.probe_alpha else None
+
+    def _adaptive_metrics(self, env, pilot, pilot_name: str, copilot, seeds: list[int], probe_error: float | None) -> dict[str, float]:
         """The adaptive form of `copilot` (the live weights) at its own cap, on the same episodes."""
         from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
 
-        adaptive = AdaptiveCSACopilot(copilot, self.adaptive_rule)
+        adaptive = AdaptiveCSACopilot(copilot, self.adaptive_rule, probe_error)
         summary = rollout(env, pilot, adaptive, max(OWN_ALPHAS[adaptive.name]), seeds, pilot_seed=self.pilot_seed(pilot_name)).summary()
         return {f"rollout/{pilot_name}/{adaptive.name}/{k}": summary[k] for k in ("success", "crash", "action_deviation")}
 

@@ -25,6 +25,9 @@ and the probe level were each chosen once on the lander, pooled over its four pi
 grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.constant(c)`
 (alpha_min == alpha_max == c) skips the probe and is exactly `CSACopilot` at alpha min(c, alpha).
 `evaluate.adaptive_rule` (`AdaptiveRule.from_settings`) overrides constants to study the rule.
+`error_reference` (off by default) makes the gain relative to the student: a student whose probe error on
+the expert's own actions (`csa.probe_error`, measured at each validation of distillation) is e runs
+gain * error_reference / e (`effective_gain`), i.e. sigma_hat is read in units of the student's own error.
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, `extra_calls`). Rows whose level is 0 get
@@ -65,6 +68,9 @@ GAIN = 0.5
 # facts: "30-level grid, level index 9"): <= 30 distinct levels per batch, so CSACopilot's per-alpha
 # constants stay cached (its LRU holds 32) and rows at one level share one graph call.
 GRID_LEVELS = 30
+# Off (0) in the method's rule; `adaptive_rule error_reference=E` studies the gain made relative to a student of probe
+# error E (the lander demo student's, on which GAIN was chosen: 0.0638, `bench/adaptive_alpha.py` / `csa.probe_error`).
+ERROR_REFERENCE = 0.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,10 @@ class AdaptiveRule:
     alpha_min: float = 0.0
     alpha_max: float = 1.0
     grid_levels: int = GRID_LEVELS
+    # 0: sigma_hat read as it is. > 0: the gain is relative to a student whose probe error (its sigma_hat on the
+    # expert's own actions, `csa.probe_error`) is this value; a student of error e then runs gain * error_reference / e
+    # (`AdaptiveCSACopilot.effective_gain`), so the rule tuned on one student carries to students of other tasks.
+    error_reference: float = ERROR_REFERENCE
 
     def __post_init__(self) -> None:
         for name in ("probe_alpha", "alpha_min", "alpha_max"):
@@ -86,6 +96,9 @@ class AdaptiveRule:
             raise ValueError(f"AdaptiveRule.alpha_min ({self.alpha_min}) must not exceed alpha_max ({self.alpha_max})")
         if isinstance(self.gain, bool) or not isinstance(self.gain, (int, float)) or not (math.isfinite(self.gain) and self.gain >= 0.0):
             raise ValueError(f"AdaptiveRule.gain must be a finite number >= 0, got {self.gain!r}")
+        if isinstance(self.error_reference, bool) or not isinstance(self.error_reference, (int, float)) or not (
+                math.isfinite(self.error_reference) and self.error_reference >= 0.0):
+            raise ValueError(f"AdaptiveRule.error_reference must be a finite number >= 0 (0: off), got {self.error_reference!r}")
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
@@ -134,6 +147,27 @@ class AdaptiveRule:
         return self.alpha_min == self.alpha_max
 
 
+def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> float:
+    """The gain a copilot runs: `rule.gain`, or with `error_reference` the gain scaled to this student's probe error."""
+    if rule.error_reference == 0.0 or rule.is_constant:
+        return rule.gain
+    if probe_error is None or not (math.isfinite(probe_error) and probe_error > 0):
+        raise ValueError(f"{name}: the rule's error_reference needs the student's probe error (csa.probe_error, measured at each "
+                         f"validation of distillation since 0194b83), got {probe_error!r}: re-distil the student, pass probe_error=, "
+                         "or set adaptive_rule error_reference=0")
+    return rule.gain * rule.error_reference / probe_error
+
+
+def recorded_probe_error(path: str | os.PathLike, probe_alpha: float) -> float | None:
+    """The student's probe error as its checkpoint recorded it at `probe_alpha` (None: not recorded there): the plain
+    (csa-adaptive) probe's, the task's scale, for both variants. The dagger probe's own is lower by what the intent
+    adds (lander 0.054 against 0.064), and scaling by it would move the dagger rule off the one tuned on the lander."""
+    from csa_lightning.modules.base import load_checkpoint
+
+    recorded = load_checkpoint(path, "consistency_student")["csa"].get("probe_error") or {}
+    return recorded.get(CSA_ADAPTIVE) if recorded.get("probe_alpha") == probe_alpha else None
+
+
 def sigma_to_alpha(sigma: Tensor, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
     """The inverse of `edm.alpha_to_sigma` (paper eq. A.1 with i / (T - 1) = 1 - alpha), elementwise:
     alpha = (sigma^(1/rho) - sigma_min^(1/rho)) / (sigma_max^(1/rho) - sigma_min^(1/rho)), sigma clamped
@@ -148,25 +182,29 @@ def noise_level(user_action: Tensor, probe_action: Tensor) -> Tensor:
     return (user_action - probe_action).norm(dim=-1) / math.sqrt(user_action.shape[-1])
 
 
-def rule_alpha(sigma_hat: Tensor, rule: AdaptiveRule, cap: float, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
+def rule_alpha(sigma_hat: Tensor, rule: AdaptiveRule, cap: float, sigma_min: float, sigma_max: float, rho: float,
+               gain: float | None = None) -> Tensor:
     """alpha [B] (float64) = min(cap, clip(round_T(sigma_to_alpha(gain * sigma_hat)), alpha_min, alpha_max)), in [0, 1],
-    round_T rounding to the nearest level t / (T - 1) of a T = grid_levels grid (the paper's alpha = t / T)."""
+    round_T rounding to the nearest level t / (T - 1) of a T = grid_levels grid (the paper's alpha = t / T);
+    `gain`: the copilot's `effective_gain` (default: the rule's own)."""
     # The reference form of the rule; the copilot runs the same map as `alpha_levels` + `level_alpha`.
-    alpha = sigma_to_alpha(rule.gain * sigma_hat.double(), sigma_min, sigma_max, rho)
+    alpha = sigma_to_alpha((rule.gain if gain is None else gain) * sigma_hat.double(), sigma_min, sigma_max, rho)
     alpha = torch.round(alpha * (rule.grid_levels - 1)) / (rule.grid_levels - 1)
     return alpha.clamp(rule.alpha_min, rule.alpha_max).clamp(0.0, min(cap, 1.0))
 
 
-def alpha_levels(rule: AdaptiveRule, sigma_min: float, sigma_max: float, rho: float) -> tuple[Tensor, Tensor]:
+def alpha_levels(rule: AdaptiveRule, sigma_min: float, sigma_max: float, rho: float, gain: float | None = None) -> tuple[Tensor, Tensor]:
     """(thresholds [K - 1] float32, levels [K] float64): `rule_alpha` precomputed as a lookup, once per copilot.
 
     sigma_to_alpha is increasing, so rounding gain * sigma_hat's alpha to the grid is finding sigma_hat's
     bucket among the sigmas of the grid's midpoints, divided by the gain: one `bucketize` per call instead
-    of ~10 elementwise ops (what dominates at batch 1). Gain 0: every sigma_hat falls in the first bucket."""
+    of ~10 elementwise ops (what dominates at batch 1). Gain 0: every sigma_hat falls in the first bucket.
+    `gain`: the copilot's `effective_gain` (default: the rule's own)."""
+    gain = rule.gain if gain is None else gain
     grid = torch.arange(rule.grid_levels, dtype=torch.float64) / (rule.grid_levels - 1)
     mids = ((grid[1:] + grid[:-1]) / 2).tolist()
     sigmas = [edm.alpha_to_sigma(m, sigma_min, sigma_max, rho) for m in mids]
-    thresholds = torch.tensor([x / rule.gain if rule.gain > 0 else math.inf for x in sigmas], dtype=torch.float32)
+    thresholds = torch.tensor([x / gain if gain > 0 else math.inf for x in sigmas], dtype=torch.float32)
     return thresholds, grid.clamp(rule.alpha_min, rule.alpha_max)
 
 
@@ -192,21 +230,26 @@ class AdaptiveCSACopilot(Copilot):
     validated once, by `Copilot.act`. `last_choice` is the `AlphaChoice` of the latest call (for plots / logs).
     """
 
-    def __init__(self, csa: CSACopilot, rule: AdaptiveRule | None = None) -> None:
+    def __init__(self, csa: CSACopilot, rule: AdaptiveRule | None = None, probe_error: float | None = None) -> None:
         self.csa = csa
         self.rule = rule if rule is not None else AdaptiveRule()
         self.state_dim, self.action_dim, self.device = csa.state_dim, csa.action_dim, csa.device
         self.name = CSA_DAGGER_ADAPTIVE if csa.dagger else CSA_ADAPTIVE
+        self.probe_error = probe_error
+        self.effective_gain = effective_gain(self.rule, probe_error, self.name)
         self.last_choice: AlphaChoice | None = None
-        self._thresholds, self._levels = (t.to(self.device) for t in alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho))
+        self._thresholds, self._levels = (t.to(self.device) for t in alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho,
+                                                                                    self.effective_gain))
         n = csa.normalizer  # sigma_hat in raw units: the normaliser's per-dim scale 2 / span, and 1 / sqrt(A)
         self._scale = (2.0 / (n.action_max - n.action_min).clamp_min(1e-6) / math.sqrt(self.action_dim)).to(self.device)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, dagger: bool = False, device: str | torch.device = "cpu",
                         rule: AdaptiveRule | None = None, scripted: bool = True) -> "AdaptiveCSACopilot":
-        """From a ConsistencyStudent checkpoint alone, as `CSACopilot.from_checkpoint`."""
-        return cls(CSACopilot.from_checkpoint(path, dagger=dagger, device=device, scripted=scripted), rule)
+        """From a ConsistencyStudent checkpoint alone, as `CSACopilot.from_checkpoint` (its probe error, `csa.probe_error`,
+        included: what a rule with `error_reference` needs)."""
+        csa = CSACopilot.from_checkpoint(path, dagger=dagger, device=device, scripted=scripted)
+        return cls(csa, rule, recorded_probe_error(path, (rule or AdaptiveRule()).probe_alpha))
 
     def choose_alpha(self, state: Tensor, user_action: Tensor, cap: float, intent: Tensor | None = None) -> AlphaChoice:
         """The per-row alpha for validated float32 [B, S], [B, A] tensors (one probe call; none for a constant rule).
@@ -247,7 +290,8 @@ class AdaptiveCSACopilot(Copilot):
     def table(self) -> dict[str, Any]:
         """The rule as the torch-free runtime applies it (`csa_lightning.runtime.adaptive.AdaptiveTable`, the
         export's `csa.adaptive`): this copilot's own lookup and scale, so that the runtime recomputes nothing."""
-        return {"rule": self.rule.to_dict(), "probe_alpha": self.rule.probe_alpha, "thresholds": self._thresholds.tolist(),
+        return {"rule": self.rule.to_dict(), "probe_error": self.probe_error, "effective_gain": self.effective_gain,
+                "probe_alpha": self.rule.probe_alpha, "thresholds": self._thresholds.tolist(),
                 "levels": self._levels.tolist(), "scale": self._scale.tolist()}
 
     def sigma(self, alpha: float) -> float:
@@ -265,5 +309,5 @@ class AdaptiveCSACopilot(Copilot):
         return int(self.csa.dagger and self.nfe(alpha) > 0)
 
 
-__all__ = ["GAIN", "GRID_LEVELS", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
+__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
            "noise_level", "rule_alpha", "sigma_to_alpha"]

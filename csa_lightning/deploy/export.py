@@ -51,7 +51,7 @@ import torch
 
 from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_bytes
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, recorded_probe_error
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
@@ -250,10 +250,10 @@ def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], c
 
 def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | None = None, atol: float = DEFAULT_ATOL,
                    checkpoint: Mapping[str, Any] | None = None, checkpoint_path: str | None = None,
-                   alpha: float | None = None, rule: AdaptiveRule | None = None) -> dict[str, Any]:
-    """Export `copilot` (for every alpha, for `alpha` only, or with `rule` as its adaptive form), check it against
-    its torch eager path, attach the metadata and write `out` atomically (nothing is written if a check fails);
-    returns the metadata."""
+                   alpha: float | None = None, rule: AdaptiveRule | None = None, probe_error: float | None = None) -> dict[str, Any]:
+    """Export `copilot` (for every alpha, for `alpha` only, or with `rule` as its adaptive form; `probe_error`: the
+    student's, for a rule with error_reference), check it against its torch eager path, attach the metadata and write
+    `out` atomically (nothing is written if a check fails); returns the metadata."""
     import onnx
 
     if alpha is not None and not 0.0 < alpha <= 1.0:
@@ -262,7 +262,7 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
         raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
     model = to_onnx(copilot, opset, alpha)
     check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha)
-    adaptive = AdaptiveCSACopilot(copilot, rule) if rule is not None else None
+    adaptive = AdaptiveCSACopilot(copilot, rule, probe_error) if rule is not None else None
     if adaptive is not None:
         check = {**check, "adaptive": check_adaptive(model.SerializeToString(), adaptive, atol)}
     version = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), opset)
@@ -286,7 +286,8 @@ def export_onnx(checkpoint_path: str | os.PathLike, out: str | os.PathLike, dagg
     returns its metadata."""
     path = os.fspath(checkpoint_path)
     copilot, checkpoint = load_copilot(path, dagger)
-    return export_copilot(copilot, out, opset, atol, checkpoint, path, alpha, rule)
+    probe_error = recorded_probe_error(path, rule.probe_alpha) if rule is not None else None
+    return export_copilot(copilot, out, opset, atol, checkpoint, path, alpha, rule, probe_error)
 
 
 def default_out(checkpoint: str, dagger: bool, adaptive: bool = False) -> str:

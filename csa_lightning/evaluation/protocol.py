@@ -340,6 +340,7 @@ def _copilot_entry(copilot: Copilot, alphas: Sequence[float]) -> dict[str, Any]:
     rule = getattr(copilot, "rule", None)
     if rule is not None:
         entry["rule"] = rule.to_dict()
+        entry["effective_gain"], entry["probe_error"] = copilot.effective_gain, copilot.probe_error
     return entry
 
 

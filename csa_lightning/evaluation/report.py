@@ -81,7 +81,9 @@ def _header(report: Mapping[str, Any]) -> list[str]:
 
 def _rules(report: Mapping[str, Any]) -> list[str]:
     """One line per adaptive copilot: the rule constants its alpha came from (results.json: copilots.<name>.rule)."""
-    return [f"{name}: alpha per step by the rule " + ", ".join(f"{k} {v:g}" for k, v in entry["rule"].items()) + "."
+    return [f"{name}: alpha per step by the rule " + ", ".join(f"{k} {v:g}" for k, v in entry["rule"].items())
+            + (f" (this student's probe error {entry['probe_error']:.4g}: gain {entry['effective_gain']:.4g})"
+               if entry["rule"].get("error_reference") and entry.get("probe_error") else "") + "."
             for name, entry in report["copilots"].items() if isinstance(entry, Mapping) and entry.get("rule")]
 
 

@@ -174,10 +174,11 @@ def session_copilot(checkpoint: str | os.PathLike, dagger: bool = False, adaptiv
     copilot: Copilot = csa
     record = {**checkpoint_record(checkpoint, csa.name, dagger), "sigma_min": csa.sigma_min, "sigma_max": csa.sigma_max, "rho": csa.rho}
     if adaptive:
-        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, recorded_probe_error
 
-        copilot = AdaptiveCSACopilot(csa, AdaptiveRule.from_settings(adaptive_rule))
-        record.update(name=copilot.name, adaptive_rule=copilot.rule.to_dict())
+        rule = AdaptiveRule.from_settings(adaptive_rule)
+        copilot = AdaptiveCSACopilot(csa, rule, recorded_probe_error(checkpoint, rule.probe_alpha))
+        record.update(name=copilot.name, adaptive_rule=copilot.rule.to_dict(), effective_gain=copilot.effective_gain)
     return copilot, record
 
 

@@ -192,18 +192,26 @@ class ConsistencyStudent(TransitionModule):
     def on_validation_epoch_start(self) -> None:
         self._probe_rows: dict[str, list[Tensor]] = {}
 
-    def on_validation_epoch_end(self) -> None:
-        """The probe's median displacement on the validation rows' expert actions, per adaptive copilot: logged
-        (`val/probe_error_<copilot>`) and kept in the checkpoint (`csa.probe_error`), with the probe level it holds for."""
-        rows = {name: torch.cat(values) for name, values in self._probe_rows.items() if values}
-        if not rows or self.trainer.sanity_checking:
-            return
+    def measured_probe_error(self) -> dict[str, Any] | None:
+        """The probe's median displacement on this validation's expert actions so far, per adaptive copilot, with the
+        probe level it holds for (None before any validation row): what `csa.probe_error` keeps, and what the rollout
+        callback's adaptive copilots read in the same validation."""
+        rows = {name: torch.cat(values) for name, values in getattr(self, "_probe_rows", {}).items() if values}
+        if not rows:
+            return None
         from csa_lightning.copilots.adaptive import PROBE_ALPHA
 
-        self.probe_error = {"probe_alpha": PROBE_ALPHA, "rows": int(next(iter(rows.values())).numel()),
-                            **{name: float(v.median()) for name, v in rows.items()}}
-        for name, v in rows.items():
-            self.log(f"val/probe_error_{name}", float(v.median()), batch_size=v.numel())
+        return {"probe_alpha": PROBE_ALPHA, "rows": int(next(iter(rows.values())).numel()), **{k: float(v.median()) for k, v in rows.items()}}
+
+    def on_validation_epoch_end(self) -> None:
+        """Log the probe error (`val/probe_error_<copilot>`) and keep it for the checkpoint (`csa.probe_error`)."""
+        measured = self.measured_probe_error()
+        if measured is None or self.trainer.sanity_checking:
+            return
+        self.probe_error = measured
+        for name, value in measured.items():
+            if name not in ("probe_alpha", "rows"):
+                self.log(f"val/probe_error_{name}", value, batch_size=measured["rows"])
 
     def deployed(self) -> torch.nn.Module:
         return self.target.module if self.hparams.deploy_weights == "target" else self.student
