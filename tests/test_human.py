@@ -386,3 +386,20 @@ def test_play_refuses_a_bad_adaptive_request_before_the_window_opens(student, mo
     monkeypatch.setattr(play, "fly", lambda *a, **k: pytest.fail("flew"))
     with pytest.raises(SystemExit, match=match):
         play.main(["--config", CONFIG, "--student", student, *flags])
+
+
+def test_replay_of_an_adaptive_session_shows_the_applied_alpha_and_its_sigma(played_adaptive, tmp_path):
+    from csa_lightning.diffusion.schedule import alpha_to_sigma
+    from csa_lightning.human.replay import Replayer, replay
+
+    summary = replay(played_adaptive, out=tmp_path / "adaptive.mp4", tensorboard=False)
+    assert (tmp_path / "adaptive.mp4").stat().st_size > 0 and summary["max_state_deviation"] < 1e-4
+    s = load_session(played_adaptive)
+    d = {k: s.data[k].numpy() for k in ("alpha", "applied_alpha", "sigma")}
+    c, row = s.metadata["copilot"], len(s) - 1
+    sigma = alpha_to_sigma(float(d["applied_alpha"][row]), c["sigma_min"], c["sigma_max"], c["rho"])
+    replayer = Replayer(s)
+    try:
+        assert replayer._assistance(d, row) == f"cap {d['alpha'][row]:.2f}   applied alpha {d['applied_alpha'][row]:.2f}   sigma {sigma:.3f}"
+    finally:
+        replayer.close()

@@ -217,9 +217,9 @@ class PlayLoop:
             assist = "no copilot (--no_copilot)"
         else:
             assist = f"copilot {'ON' if c.copilot_on else 'OFF'} ({c.copilot.name})   alpha {c.alpha:.2f}   sigma {c.sigma:.3f}"
-            if c.adaptive:  # the live alpha is its cap
+            if c.adaptive:  # the live alpha is its cap; the row was denoised from the applied alpha's sigma
                 r = c.last_result
-                applied = f"{r.applied_alpha:.2f}" if r is not None and c.assisting else "-"
+                applied = f"{r.applied_alpha:.2f}   sigma {c.copilot.sigma(r.applied_alpha):.3f}" if r is not None and c.assisting else "-"
                 assist = f"copilot {'ON' if c.copilot_on else 'OFF'} ({c.copilot.name})   cap {c.alpha:.2f}   applied alpha {applied}"
         lat = list(c.latencies_ms)[-HUD_WINDOW:]
         lat_text = f"{np.percentile(lat, 50):.2f} ms (p99 {np.percentile(lat, 99):.2f})" if lat else "-"

@@ -88,15 +88,21 @@ class Replayer:
         on, (p0, p1), (c0, c1) = bool(d["copilot_on"][i]), d["pilot_action"][i], d["copilot_action"][i]
         assisted = on and float(d["alpha"][i]) > 0
         return [f"replay {self.session.path.name}   episode {e + 1}/{len(self.meta['episodes'])}   step {int(d['step'][i])}   t {d['time'][i]:.2f} s",
-                f"copilot {'ON' if on else 'OFF'}   alpha {d['alpha'][i]:.2f}{self._applied(d, i)}   sigma {d['sigma'][i]:.3f}   "
-                f"latency {d['copilot_ms'][i]:.2f} ms",
+                f"copilot {'ON' if on else 'OFF'}   {self._assistance(d, i)}   latency {d['copilot_ms'][i]:.2f} ms",
                 (f"pilot ({p0:+.2f}, {p1:+.2f})", draw.PILOT_COLOR),
                 (f"copilot ({c0:+.2f}, {c1:+.2f})" if assisted else "copilot -", draw.COPILOT_COLOR)]
 
-    def _applied(self, d: dict[str, np.ndarray], i: int) -> str:
-        """An adaptive copilot's own alpha beside its cap (a fixed copilot applies the setting: nothing to add)."""
+    def _assistance(self, d: dict[str, np.ndarray], i: int) -> str:
+        """alpha and sigma; for an adaptive copilot its cap, then the alpha it applied and that alpha's sigma
+        (the recorded schedule's), since the cap's sigma is not what the row was denoised from."""
+        from csa_lightning.diffusion.schedule import alpha_to_sigma
+
         copilot = self.meta.get("copilot") or {}
-        return f" (applied {d['applied_alpha'][i]:.2f})" if copilot.get("adaptive_rule") is not None else ""
+        if copilot.get("adaptive_rule") is None:
+            return f"alpha {d['alpha'][i]:.2f}   sigma {d['sigma'][i]:.3f}"
+        applied = float(d["applied_alpha"][i])
+        sigma = alpha_to_sigma(applied, copilot["sigma_min"], copilot["sigma_max"], copilot["rho"]) if applied > 0 else 0.0
+        return f"cap {d['alpha'][i]:.2f}   applied alpha {applied:.2f}   sigma {sigma:.3f}"
 
     def close(self) -> None:
         self.env.close()
