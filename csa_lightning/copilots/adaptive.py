@@ -84,7 +84,8 @@ class AdaptiveRule:
     grid_levels: int = GRID_LEVELS
     # 0: sigma_hat read as it is. > 0: the gain is relative to a student whose probe error (its sigma_hat on the
     # expert's own actions, `csa.probe_error`) is this value; a student of error e then runs gain * error_reference / e
-    # (`AdaptiveCSACopilot.effective_gain`), so the rule tuned on one student carries to students of other tasks.
+    # (`AdaptiveCSACopilot.effective_gain`): meant to carry the rule tuned on one student to other tasks' students (on the
+    # charger it overshoots: README, "The adaptive rule's constants across tasks").
     error_reference: float = ERROR_REFERENCE
 
     def __post_init__(self) -> None:
@@ -153,8 +154,8 @@ def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> 
         return rule.gain
     if probe_error is None or not (math.isfinite(probe_error) and probe_error > 0):
         raise ValueError(f"{name}: the rule's error_reference needs the student's probe error (csa.probe_error, measured at each "
-                         f"validation of distillation since 0194b83), got {probe_error!r}: re-distil the student, pass probe_error=, "
-                         "or set adaptive_rule error_reference=0")
+                         f"validation of distillation; older checkpoints lack it), got {probe_error!r}: re-distil the student, "
+                         "pass probe_error=, or set adaptive_rule error_reference=0")
     return rule.gain * rule.error_reference / probe_error
 
 

@@ -155,15 +155,20 @@ def to_onnx(copilot: CSACopilot, opset: int | None = None, alpha: float | None =
     return program.model_proto
 
 
-def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Sequence[float]], atol: float,
-                 alpha: float | None = None, samples: int = CHECK_SAMPLES) -> dict[str, Any]:
-    """max |onnx - torch eager| per alpha (CHECK_ALPHAS, or the one fixed `alpha`) on `samples` inputs from
-    the data's range; ValueError above `atol`."""
+def _check_session(model_bytes: bytes) -> Any:
+    """An onnxruntime session of the graph being exported, one thread, on the CPU (what the checks run)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
-    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+
+
+def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Sequence[float]], atol: float,
+                 alpha: float | None = None, samples: int = CHECK_SAMPLES) -> dict[str, Any]:
+    """max |onnx - torch eager| per alpha (CHECK_ALPHAS, or the one fixed `alpha`) on `samples` inputs from
+    the data's range; ValueError above `atol`."""
+    session = _check_session(model_bytes)
     state, action = sample_inputs(stats, samples, seed=12)
     errors = {}
     for a in CHECK_ALPHAS if alpha is None else (alpha,):
@@ -184,11 +189,7 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
     """The runtime's adaptive rule over the exported graph against the torch adaptive copilot (eager), per cap
     (ADAPTIVE_CHECK_CAPS) on `samples` inputs from the data's range: the rows' chosen alphas must agree (but for
     at most MAX_LEVEL_DISAGREEMENT of rows at a bucket's edge) and, where they do, the actions to `atol`."""
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    session = _check_session(model_bytes)
     csa = adaptive.csa
 
     def call(state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
