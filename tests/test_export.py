@@ -348,3 +348,29 @@ def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path):
     onnx.save(model, path)
     with pytest.raises(ValueError, match="inconsistent csa.adaptive table.*export --adaptive"):
         OnnxCopilot(path)
+
+
+def test_adaptive_exports_carry_their_own_format_and_constant_rules_skip_the_probe(exported_adaptive, tmp_path):
+    """Format 2 (a format-1-only runtime would run the graph as plain CSA at the cap); a constant rule makes no
+    probe call, as in torch; level 0 returns a copy, never the caller's array."""
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+
+    ckpts, paths = exported_adaptive
+    assert OnnxCopilot(paths["csa-adaptive"]).metadata["format"] == 2 and OnnxCopilot(str(Path(paths["csa-adaptive"]).with_name("csa.onnx"))).metadata["format"] == 1
+    constant = str(tmp_path / "constant.onnx")
+    export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "alpha_min=0.3,alpha_max=0.3", "--out", constant])
+    runtime, plain = OnnxCopilot(constant), OnnxCopilot(str(Path(paths["csa-adaptive"]).with_name("csa.onnx")))
+    state, action = sample_inputs(torch_copilot(ckpts, "csa").normalizer.stats(), 64, seed=8)
+    calls = []
+    call = runtime.call
+    runtime.call = lambda s, a, alpha: calls.append(alpha) or call(s, a, alpha)
+    np.testing.assert_array_equal(runtime.act(state, action, 1.0), plain.act(state, action, 0.3))
+    assert calls == [0.3] and runtime.nfe(1.0) == 1 and runtime.nfe(0.0) == 0
+    zero = str(tmp_path / "zero.onnx")
+    export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=0", "--out", zero])  # every row at level 0
+    torch_zero = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], rule=AdaptiveRule(gain=0.0))
+    for copilot in (OnnxCopilot(zero), torch_zero):
+        for s, a in ((state, action), (state[0], action[0])):
+            out = copilot.act(s, a, 1.0)
+            np.testing.assert_array_equal(out, a)
+            assert not np.shares_memory(out, a)

@@ -403,3 +403,15 @@ def test_replay_of_an_adaptive_session_shows_the_applied_alpha_and_its_sigma(pla
         assert replayer._assistance(d, row) == f"cap {d['alpha'][row]:.2f}   applied alpha {d['applied_alpha'][row]:.2f}   sigma {sigma:.3f}"
     finally:
         replayer.close()
+
+
+def test_the_scripted_human_flies_the_adaptive_copilot(student, tmp_path):
+    from csa_lightning.human.scripted_human import main
+
+    s = load_session(main(["--out", str(tmp_path / "s"), "--episodes", "1", "--student", student, "--adaptive",
+                           "--max_episode_steps", "60"]))
+    alpha, applied = s.data["alpha"].numpy(), s.data["applied_alpha"].numpy()
+    assert s.metadata["copilot"]["name"] == "csa-adaptive" and (alpha == 1.0).all() and (applied <= 1.0).all()
+    assert s.metadata["copilot"]["effective_gain"] == s.metadata["copilot"]["adaptive_rule"]["gain"]
+    with pytest.raises(SystemExit, match="need --student"):
+        main(["--out", str(tmp_path / "t"), "--adaptive_rule", "gain=1"])

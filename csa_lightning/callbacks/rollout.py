@@ -177,11 +177,10 @@ class RolloutCallback(Callback):
 
     def _probe_error(self, pl_module: L.LightningModule) -> float | None:
         """The live student's probe error, measured in this validation (`ConsistencyStudent.measured_probe_error`)."""
-        from csa_lightning.copilots import CSA_ADAPTIVE
+        from csa_lightning.copilots.adaptive import probe_error_at
 
         measure = getattr(pl_module, "measured_probe_error", None)
-        measured = measure() if callable(measure) else None
-        return measured.get(CSA_ADAPTIVE) if measured and measured["probe_alpha"] == self.adaptive_rule.probe_alpha else None
+        return probe_error_at(measure() if callable(measure) else None, self.adaptive_rule.probe_alpha)
 
     def _adaptive_metrics(self, env, pilot, pilot_name: str, copilot, seeds: list[int], probe_error: float | None) -> dict[str, float]:
         """The adaptive form of `copilot` (the live weights) at its own cap, on the same episodes."""

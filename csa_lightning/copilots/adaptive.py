@@ -69,7 +69,8 @@ GAIN = 0.5
 # constants stay cached (its LRU holds 32) and rows at one level share one graph call.
 GRID_LEVELS = 30
 # Off (0) in the method's rule; `adaptive_rule error_reference=E` studies the gain made relative to a student of probe
-# error E (the lander demo student's, on which GAIN was chosen: 0.0638, `bench/adaptive_alpha.py` / `csa.probe_error`).
+# error E. The README's study used E = 0.0638, the lander demo student's (on which GAIN was chosen) median on 3,000
+# dataset rows; its checkpoint, measured on its validation rows, records 0.0673 (which would run gain 0.474 there).
 ERROR_REFERENCE = 0.0
 
 
@@ -103,6 +104,9 @@ class AdaptiveRule:
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
+        if self.error_reference > 0 and self.probe_alpha != PROBE_ALPHA:
+            raise ValueError(f"AdaptiveRule.error_reference needs probe_alpha {PROBE_ALPHA}: students record their probe error at "
+                             f"that level only (csa.probe_error), got probe_alpha {self.probe_alpha}")
         if not self.is_constant and self.probe_alpha == 0.0:
             raise ValueError("AdaptiveRule.probe_alpha must be > 0: at alpha 0 the probe returns a_u and measures nothing")
 
@@ -162,11 +166,18 @@ def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> 
 def recorded_probe_error(path: str | os.PathLike, probe_alpha: float) -> float | None:
     """The student's probe error as its checkpoint recorded it at `probe_alpha` (None: not recorded there): the plain
     (csa-adaptive) probe's, the task's scale, for both variants. The dagger probe's own is lower by what the intent
-    adds (lander 0.054 against 0.064), and scaling by it would move the dagger rule off the one tuned on the lander."""
+    adds (lander, 3,000 dataset rows: 0.054 against 0.064), and scaling by it would move the dagger rule off the one
+    tuned on the lander."""
     from csa_lightning.modules.base import load_checkpoint
 
-    recorded = load_checkpoint(path, "consistency_student")["csa"].get("probe_error") or {}
-    return recorded.get(CSA_ADAPTIVE) if recorded.get("probe_alpha") == probe_alpha else None
+    return probe_error_at(load_checkpoint(path, "consistency_student")["csa"].get("probe_error"), probe_alpha)
+
+
+def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> float | None:
+    """The scale of a probe-error record (`csa.probe_error`, `ConsistencyStudent.measured_probe_error`): its plain
+    (csa-adaptive) entry if it was measured at `probe_alpha`, else None."""
+    record = record or {}
+    return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
 def sigma_to_alpha(sigma: Tensor, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
@@ -281,9 +292,10 @@ class AdaptiveCSACopilot(Copilot):
         return out
 
     def _at(self, state: Tensor, user_action: Tensor, alpha: float, probe: Tensor | None, intent: Tensor | None) -> Tensor:
-        """CSA at one alpha; alpha 0 is a_u itself (as `Copilot.act`), the probe level reuses the probe."""
+        """CSA at one alpha; alpha 0 is a copy of a_u (as `Copilot.act`: never the caller's own array), the probe level
+        reuses the probe."""
         if alpha == 0.0:
-            return user_action
+            return user_action.clone()
         if probe is not None and alpha == self.rule.probe_alpha:
             return probe
         return self.csa.act_given_intent(state, user_action, alpha, intent)
@@ -310,5 +322,5 @@ class AdaptiveCSACopilot(Copilot):
         return int(self.csa.dagger and self.nfe(alpha) > 0)
 
 
-__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
+__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "probe_error_at", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
            "noise_level", "rule_alpha", "sigma_to_alpha"]

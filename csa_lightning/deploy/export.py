@@ -55,7 +55,7 @@ from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, re
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
-from csa_lightning.runtime.onnx_copilot import FORMAT, METADATA_PREFIX
+from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, METADATA_PREFIX
 from csa_lightning.versions import library_versions
 
 FORMATS = ("onnx",)
@@ -195,7 +195,7 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
     def call(state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
         return session.run(list(OUTPUT_NAMES), {"state": state, "user_action": user_action, "sigma": np.array([csa.sigma(alpha)], np.float32)})[0]
 
-    table = AdaptiveTable.from_metadata(adaptive.table(), adaptive.action_dim)
+    table = AdaptiveTable.from_metadata(json.loads(_json(adaptive.table())), adaptive.action_dim)  # as the file will hold it
     state, action = sample_inputs(csa.normalizer.stats(), samples, seed=13)
     errors, disagree = {}, {}
     for cap in ADAPTIVE_CHECK_CAPS:
@@ -269,7 +269,7 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
     version = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), opset)
     meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha)
     if adaptive is not None:
-        meta.update(copilot=adaptive.name, adaptive=adaptive.table())
+        meta.update(format=ADAPTIVE_FORMAT, copilot=adaptive.name, adaptive=adaptive.table())
     del model.metadata_props[:]
     for key, value in meta.items():
         entry = model.metadata_props.add()

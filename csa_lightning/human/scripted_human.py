@@ -133,8 +133,8 @@ def main(args: Sequence[str] | None = None) -> Path:
     except ValueError as err:
         raise SystemExit(f"scripted_human: {err}") from None
     copilot, record = None, None
-    if ns.adaptive and not ns.student:
-        raise SystemExit("scripted_human: --adaptive needs --student <checkpoint>")
+    if (ns.adaptive or ns.adaptive_rule) and not ns.student:
+        raise SystemExit("scripted_human: --adaptive / --adaptive_rule need --student <checkpoint>")
     if ns.student:
         from csa_lightning.copilots.adaptive import AdaptiveRule
 

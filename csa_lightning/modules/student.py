@@ -208,7 +208,10 @@ class ConsistencyStudent(TransitionModule):
         measured = self.measured_probe_error()
         if measured is None or self.trainer.sanity_checking:
             return
-        self.probe_error = measured
+        if not all(math.isfinite(v) for k, v in measured.items() if k not in ("probe_alpha", "rows")):
+            raise FloatingPointError(f"the adaptive probe's error on the validation rows is not finite ({measured}): the student's "
+                                     "outputs are not finite; check the losses (val/loss) and lower the learning rate")
+        self.probe_error = measured  # this rank's validation rows (under DDP each rank measures its own shard)
         for name, value in measured.items():
             if name not in ("probe_alpha", "rows"):
                 self.log(f"val/probe_error_{name}", value, batch_size=measured["rows"])

@@ -12,6 +12,7 @@ has one home and the runtime only reads it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
@@ -27,20 +28,28 @@ class AdaptiveTable:
     the level of each bucket and the per-dimension scale from raw action units to sigma_hat's."""
 
     probe_alpha: float
-    thresholds: np.ndarray  # [K - 1] float32, increasing
+    thresholds: np.ndarray  # [K - 1] float32, increasing (+inf: gain 0; JSON null)
     levels: np.ndarray  # [K] float64, in [0, 1]
     scale: np.ndarray  # [A] float32
     rule: Mapping[str, Any]  # the AdaptiveRule's constants, for the record
 
+    @property
+    def constant(self) -> bool:
+        """The rule's constant form (alpha_min == alpha_max): no probe, every row at min(that alpha, cap)."""
+        return self.rule.get("alpha_min") == self.rule.get("alpha_max")
+
     @classmethod
     def from_metadata(cls, meta: Mapping[str, Any], action_dim: int, source: str = "the model") -> "AdaptiveTable":
         try:
-            table = cls(float(meta["probe_alpha"]), np.asarray(meta["thresholds"], np.float32),
+            thresholds = [math.inf if t is None else float(t) for t in meta["thresholds"]]  # the export writes inf as null
+            table = cls(float(meta["probe_alpha"]), np.asarray(thresholds, np.float32),
                         np.asarray(meta["levels"], np.float64), np.asarray(meta["scale"], np.float32), dict(meta["rule"]))
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{source} has an unreadable csa.adaptive entry ({err!r}): re-export it with `export --adaptive`") from None
-        if (table.levels.ndim != 1 or table.thresholds.shape != (table.levels.size - 1,) or table.scale.shape != (action_dim,)
-                or np.any(np.diff(table.thresholds) < 0) or not (0.0 <= table.levels.min() and table.levels.max() <= 1.0)):
+        t, levels, scale = table.thresholds, table.levels, table.scale
+        if (levels.ndim != 1 or t.shape != (levels.size - 1,) or scale.shape != (action_dim,) or np.isnan(t).any()
+                or np.any(np.diff(t) < 0) or not np.isfinite(levels).all() or not np.isfinite(scale).all() or not (scale > 0).all()
+                or not (0.0 <= levels.min() and levels.max() <= 1.0)):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
         return table
 
@@ -52,14 +61,18 @@ class AdaptiveTable:
 
 
 def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_action: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
-    """(action [B, A], alpha [B]) for validated float32 inputs: the probe call, then one call per distinct level."""
-    probe = call(state, user_action, table.probe_alpha)
-    alpha = table.choose(user_action, probe, cap)
+    """(action [B, A], alpha [B]) for validated float32 inputs: the probe call (none for a constant rule), then one
+    call per distinct level; the result never shares memory with `user_action` (level 0 returns a copy)."""
+    if table.constant:
+        probe, alpha = None, np.full(user_action.shape[0], min(float(table.levels[0]), cap))
+    else:
+        probe = call(state, user_action, table.probe_alpha)
+        alpha = table.choose(user_action, probe, cap)
 
     def at(level: float, rows: np.ndarray | slice) -> np.ndarray:
         if level == 0.0:
-            return user_action[rows]
-        if level == table.probe_alpha:
+            return user_action[rows].copy()
+        if probe is not None and level == table.probe_alpha:
             return probe[rows]
         return call(state[rows], user_action[rows], level)
 

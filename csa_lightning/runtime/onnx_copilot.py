@@ -24,7 +24,10 @@ from csa_lightning.diffusion.schedule import alpha_to_sigma  # the torch-free ho
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
 
 METADATA_PREFIX = "csa."
-FORMAT = 1  # csa.format written by csa_lightning.deploy.export
+FORMAT = 1  # csa.format written by csa_lightning.deploy.export for a fixed-alpha copilot (CSA, CSA-dagger)
+# an adaptive export: a runtime that knew only format 1 would run its graph as plain CSA at the cap, so it must refuse it
+ADAPTIVE_FORMAT = 2
+READABLE_FORMATS = (FORMAT, ADAPTIVE_FORMAT)
 DEFAULT_THREADS = 1  # batch-1 control: a thread pool costs more than it saves on a 256-wide MLP (bench/latency.py)
 
 
@@ -33,8 +36,9 @@ def parse_metadata(props: Mapping[str, str], source: str = "the model") -> dict[
     meta = {k[len(METADATA_PREFIX):]: json.loads(v) for k, v in props.items() if k.startswith(METADATA_PREFIX)}
     if "format" not in meta:
         raise ValueError(f"{source} has no csa.* metadata: export it with `python -m csa_lightning export --checkpoint <student.ckpt>`")
-    if meta["format"] != FORMAT:
-        raise ValueError(f"{source} has csa.format {meta['format']}, this runtime reads format {FORMAT}: re-export it with this csa_lightning")
+    if meta["format"] not in READABLE_FORMATS or (meta["format"] == ADAPTIVE_FORMAT) != (meta.get("adaptive") is not None):
+        raise ValueError(f"{source} has csa.format {meta['format']} (adaptive table: {meta.get('adaptive') is not None}), this runtime "
+                         f"reads formats {list(READABLE_FORMATS)} (format {ADAPTIVE_FORMAT}: an adaptive export): re-export it with this csa_lightning")
     return meta
 
 
@@ -86,7 +90,8 @@ class OnnxCopilot:
         schedule = m["sigma"]
         self.sigma_min, self.sigma_max, self.rho = float(schedule["sigma_min"]), float(schedule["sigma_max"]), float(schedule["rho"])
         self.fixed_alpha: float | None = None if m.get("alpha") is None else float(m["alpha"])  # export --alpha
-        # export --adaptive: the rule's table; `last_alpha` is the per-row alpha of the latest call (for logs)
+        # export --adaptive: the rule's table; `last_alpha` is the per-row alpha of the latest call (for logs; with several
+        # threads, any thread's latest)
         self.adaptive: AdaptiveTable | None = None if m.get("adaptive") is None else AdaptiveTable.from_metadata(
             m["adaptive"], self.action_dim, repr(self.path))
         self.last_alpha: np.ndarray | None = None
@@ -144,7 +149,9 @@ class OnnxCopilot:
 
     def nfe(self, alpha: float) -> int:
         """Student calls per `act` (the paper's NFE column): one (at most two, adaptive), none at alpha = 0."""
-        return 0 if alpha == 0 else (2 if self.adaptive is not None else 1)
+        if alpha == 0 or (self.adaptive is not None and self.adaptive.constant and min(float(self.adaptive.levels[0]), alpha) == 0):
+            return 0
+        return 2 if self.adaptive is not None and not self.adaptive.constant else 1
 
     def extra_calls(self, alpha: float) -> int:
         """Forward-model calls per `act` (CSA-dagger): one per graph call (the graph holds the forward model)."""
