@@ -148,6 +148,7 @@ class RolloutCallback(Callback):
         metrics: dict[str, float] = {}
         best_per_pilot = []
         curves: dict[str, dict[str, list[float]]] = {}
+        probe_error = self._probe_error(pl_module) if self.adaptive else None  # once: the same weights for every pilot
         for pilot_name, eps in self.pilots.items():
             pilot = make_pilot(pilot_name, self._expert, eps, spec.action_low, spec.action_high)
             if pilot_name not in self._surrogate:
@@ -168,7 +169,7 @@ class RolloutCallback(Callback):
                 curves.setdefault(pilot_name, {})[variant] = successes
                 metrics[f"rollout/{pilot_name}/{variant}/best_success"] = max(successes)
                 if self.adaptive:
-                    metrics.update(self._adaptive_metrics(env, pilot, pilot_name, copilot, seeds, self._probe_error(pl_module)))
+                    metrics.update(self._adaptive_metrics(env, pilot, pilot_name, copilot, seeds, probe_error))
                 if not dagger:
                     best_per_pilot.append(max(successes))
         metrics[SCORE] = float(np.mean(best_per_pilot)) if best_per_pilot else 0.0

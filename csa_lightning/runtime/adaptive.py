@@ -3,7 +3,7 @@
 `csa_lightning.copilots.adaptive.AdaptiveCSACopilot._act` without torch: one probe call of the graph at
 sigma(probe_alpha), sigma_hat = ||(a_u - a_probe) * scale||_2 per row (the normalised RMS displacement,
 `noise_level`), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`),
-then one call per distinct level (level 0: a_u itself; the probe level: the probe's output).
+then one call per distinct level (level 0: a copy of a_u; the probe level: the probe's output).
 
 The lookup (thresholds, levels) and the per-dimension scale are not recomputed here: the export writes
 the torch copilot's own (`AdaptiveCSACopilot.table`) into the metadata (`csa.adaptive`), so the rule
