@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
-from csa_lightning.copilots.adaptive import (AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level, rule_alpha,
-                                             sigma_to_alpha)
+from csa_lightning.copilots.adaptive import (PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
+                                             rule_alpha, sigma_to_alpha)
 from csa_lightning.diffusion import edm
 from csa_lightning.envs import env_spec
 from csa_lightning.evaluation.copilots import build_copilots
@@ -275,6 +275,37 @@ def test_the_rollout_callback_rolls_the_adaptive_copilots_without_changing_its_s
         RolloutCallback(adaptive_rule={"gain": 1.0})
     with pytest.raises(ValueError, match="unknown constant"):
         RolloutCallback(adaptive=True, adaptive_rule={"gian": 1.0})
+
+
+def test_the_rollout_callback_scales_the_gain_by_the_live_students_probe_error(ckpts):
+    """With `error_reference`, the callback runs the gain that the student's probe error of this validation gives
+    (`measured_probe_error`): error_reference = 2e on a student of error e runs gain 2 x 0.5 = 1, exactly the rule
+    `gain=1`; a student that measures no probe error is an error that says what to fix."""
+    from types import SimpleNamespace
+
+    from csa_lightning.callbacks import RolloutCallback
+
+    copilot = lambda dagger=False: CSACopilot.from_checkpoint(ckpts["student"], dagger=dagger, scripted=False)  # noqa: E731
+    error = 0.05
+    measured = SimpleNamespace(forward_model=object(), as_copilot=copilot,
+                               measured_probe_error=lambda: {"probe_alpha": PROBE_ALPHA, "csa-adaptive": error})
+    trainer = SimpleNamespace(datamodule=SimpleNamespace(metadata={"env": "lander", "expert": "heuristic"}))
+    common = dict(pilots={"noisy": 0.3}, alphas=[0.3], episodes=3, env_kwargs={"max_episode_steps": 60}, video=False, seed=5,
+                  adaptive=True)
+
+    def run(module, rule):
+        cb = RolloutCallback(**common, adaptive_rule=rule)
+        cb.setup(trainer, None, "fit")
+        return cb.run(module)
+
+    scaled = run(measured, {"error_reference": 2 * error})
+    doubled = run(measured, {"gain": 2 * AdaptiveRule().gain})
+    method = run(measured, {})
+    keys = [k for k in doubled if "-adaptive/" in k]
+    assert keys and all(scaled[k] == doubled[k] for k in keys)
+    assert any(method[k] != doubled[k] for k in keys if k.endswith("action_deviation"))  # the gain changed the actions
+    with pytest.raises(ValueError, match="re-distil the student"):
+        run(SimpleNamespace(forward_model=object(), as_copilot=copilot), {"error_reference": error})
 
 
 def test_distillation_records_the_probes_error_on_the_experts_actions(tmp_path, ckpts):
