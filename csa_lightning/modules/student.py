@@ -208,13 +208,13 @@ class ConsistencyStudent(TransitionModule):
         measured = self.measured_probe_error()
         if measured is None or self.trainer.sanity_checking:
             return
-        if not all(math.isfinite(v) for k, v in measured.items() if k not in ("probe_alpha", "rows")):
+        errors = {k: v for k, v in measured.items() if k not in ("probe_alpha", "rows")}  # one per copilot
+        if not all(math.isfinite(v) for v in errors.values()):
             raise FloatingPointError(f"the adaptive probe's error on the validation rows is not finite ({measured}): the student's "
                                      "outputs are not finite; check the losses (val/loss) and lower the learning rate")
         self.probe_error = measured  # this rank's validation rows (under DDP each rank measures its own shard)
-        for name, value in measured.items():
-            if name not in ("probe_alpha", "rows"):
-                self.log(f"val/probe_error_{name}", value, batch_size=measured["rows"])
+        for name, value in errors.items():
+            self.log(f"val/probe_error_{name}", value, batch_size=measured["rows"])
 
     def deployed(self) -> torch.nn.Module:
         return self.target.module if self.hparams.deploy_weights == "target" else self.student
