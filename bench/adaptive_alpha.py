@@ -122,7 +122,7 @@ def latency(adaptive: AdaptiveCSACopilot, csa: CSACopilot, states: list, repeats
     copilots = {"csa@0.3": (csa, 0.3), "csa-adaptive@1": (adaptive, 1.0)}
     if csa.forward_model is not None:
         dagger = csa.with_dagger(True)
-        copilots.update({"csa-dagger@0.3": (dagger, 0.3), "csa-dagger-adaptive@1": (AdaptiveCSACopilot(dagger, adaptive.rule), 1.0)})
+        copilots.update({"csa-dagger@0.3": (dagger, 0.3), "csa-dagger-adaptive@1": (AdaptiveCSACopilot(dagger, adaptive.rule, adaptive.probe_error), 1.0)})
     times: dict[str, list[float]] = {key: [] for key in copilots}
     for n, p in enumerate(picks):
         s, u = pairs[p]

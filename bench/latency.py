@@ -47,7 +47,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from csa_lightning.copilots import CSA_ADAPTIVE, OWN_ALPHAS  # noqa: E402
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule  # noqa: E402
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, recorded_probe_error  # noqa: E402
 from csa_lightning.copilots.base import Copilot  # noqa: E402
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.copilots.ddpm import DDPMCopilot  # noqa: E402
@@ -130,11 +130,15 @@ def build_copilots(args, onnx_dir: str) -> tuple[dict[str, dict[str, tuple[Any, 
             impls["onnxruntime_fixed_alpha"] = (OnnxCopilot(fixed, threads=args.threads), args.alpha)
         out[name] = impls
         if not args.no_adaptive:  # its rule alone (cap 1, copilots.OWN_ALPHAS): the probe and the chosen level's call
+            # the method's rule; random weights record no probe error, so there it runs unscaled (the same calls per act)
             rule, cap = AdaptiveRule(), max(OWN_ALPHAS[CSA_ADAPTIVE])
-            adaptive = {impl: (AdaptiveCSACopilot(c, rule), cap) for impl, (c, _) in impls.items() if impl in ("eager", "torchscript")}
+            error = recorded_probe_error(args.student, rule.probe_alpha) if args.student else None
+            if error is None:
+                rule = AdaptiveRule(error_reference=0.0)
+            adaptive = {impl: (AdaptiveCSACopilot(c, rule, error), cap) for impl, (c, _) in impls.items() if impl in ("eager", "torchscript")}
             if "onnxruntime" in impls:
                 path = os.path.join(onnx_dir, f"{name}-adaptive.onnx")
-                export_copilot(eager, path, rule=rule)
+                export_copilot(eager, path, rule=rule, probe_error=error)
                 adaptive["onnxruntime"] = (OnnxCopilot(path, threads=args.threads), cap)
             out[f"{name}-adaptive"] = adaptive
             source[f"{name}-adaptive"] = source[name]

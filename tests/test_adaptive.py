@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
-from csa_lightning.copilots.adaptive import (PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
+from csa_lightning.copilots.adaptive import (ERROR_REFERENCE, GAIN, PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
                                              rule_alpha, sigma_to_alpha)
 from csa_lightning.diffusion import edm
 from csa_lightning.envs import env_spec
@@ -299,13 +299,14 @@ def test_the_rollout_callback_scales_the_gain_by_the_live_students_probe_error(c
         return cb.run(module)
 
     scaled = run(measured, {"error_reference": 2 * error})
-    doubled = run(measured, {"gain": 2 * AdaptiveRule().gain})
-    method = run(measured, {})
+    doubled = run(measured, {"gain": 2 * AdaptiveRule().gain, "error_reference": 0.0})
+    method = run(measured, {"error_reference": 0.0})  # the gain as it is
     keys = [k for k in doubled if "-adaptive/" in k]
     assert keys and all(scaled[k] == doubled[k] for k in keys)
     assert any(method[k] != doubled[k] for k in keys if k.endswith("action_deviation"))  # the gain changed the actions
-    with pytest.raises(ValueError, match="re-distil the student"):
-        run(SimpleNamespace(forward_model=object(), as_copilot=copilot), {"error_reference": error})
+    with pytest.warns(UserWarning, match="records no probe error.*re-distil the student"):
+        unscaled = run(SimpleNamespace(forward_model=object(), as_copilot=copilot), {"error_reference": error})
+    assert all(unscaled[k] == method[k] for k in keys)  # the rule's gain, unscaled
 
 
 def test_distillation_records_the_probes_error_on_the_experts_actions(tmp_path, ckpts):
@@ -335,14 +336,18 @@ def test_distillation_records_the_probes_error_on_the_experts_actions(tmp_path, 
         copilot = AdaptiveCSACopilot.from_checkpoint(path, dagger=dagger, scripted=False)
         sigma_hat = copilot.choose_alpha(data.s[:512], data.a[:512], 1.0).sigma_hat
         assert recorded[name] == pytest.approx(float(sigma_hat.median()), rel=1e-5) and recorded[name] > 0
+        # the method's rule reads it: both variants scale the gain by the plain probe's error, the task's scale
+        assert copilot.effective_gain == pytest.approx(GAIN * ERROR_REFERENCE / recorded["csa-adaptive"])
 
 
 def test_error_reference_scales_the_gain_to_the_students_probe_error(csa):
     """gain * error_reference / e: a student whose probe error is the reference runs the rule as it is, one with half
-    of it runs twice the gain; without a probe error the copilot says what to do."""
+    of it runs twice the gain; without a probe error the copilot runs the gain unscaled and says what to do."""
     csa = csa[False]
     s, a = batch(256, seed=3)
-    plain, doubled = AdaptiveCSACopilot(csa, AdaptiveRule()), AdaptiveCSACopilot(csa, AdaptiveRule(gain=2 * AdaptiveRule().gain))
+    unscaled = AdaptiveRule(error_reference=0.0)
+    plain = AdaptiveCSACopilot(csa, unscaled)
+    doubled = AdaptiveCSACopilot(csa, AdaptiveRule(gain=2 * unscaled.gain, error_reference=0.0))
     at_reference = AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05), probe_error=0.05)
     half = AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05), probe_error=0.025)
     assert at_reference.effective_gain == pytest.approx(plain.effective_gain) and half.effective_gain == pytest.approx(doubled.effective_gain)
@@ -350,8 +355,14 @@ def test_error_reference_scales_the_gain_to_the_students_probe_error(csa):
         torch.testing.assert_close(left.act(s, a, 1.0), right.act(s, a, 1.0))
         assert torch.equal(left.last_choice.alpha, right.last_choice.alpha)
     assert half.table()["effective_gain"] == pytest.approx(2 * AdaptiveRule().gain) and half.table()["probe_error"] == 0.025
-    with pytest.raises(ValueError, match="needs the student's probe error.*re-distil the student"):
-        AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05))
+    with pytest.warns(UserWarning, match="records no probe error.*re-distil the student"):
+        assert AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05)).effective_gain == unscaled.gain
+    for bad in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="needs a finite positive probe error"):
+            AdaptiveCSACopilot(csa, AdaptiveRule(error_reference=0.05), probe_error=bad)
+    # the method's rule scales: a student of half the reference error runs twice the method's gain
+    assert AdaptiveRule().error_reference == ERROR_REFERENCE > 0
+    assert AdaptiveCSACopilot(csa, probe_error=ERROR_REFERENCE / 2).effective_gain == pytest.approx(2 * GAIN)
     with pytest.raises(ValueError, match="error_reference must be a finite number >= 0"):
         AdaptiveRule(error_reference=-1.0)
     assert AdaptiveCSACopilot(csa, AdaptiveRule(alpha_min=0.3, alpha_max=0.3,

@@ -25,9 +25,11 @@ and the probe level were each chosen once on the lander, pooled over its four pi
 grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.constant(c)`
 (alpha_min == alpha_max == c) skips the probe and is exactly `CSACopilot` at alpha min(c, alpha).
 `evaluate.adaptive_rule` (`AdaptiveRule.from_settings`) overrides constants to study the rule.
-`error_reference` (off by default) makes the gain relative to the student: a student whose probe error on
-the expert's own actions (`csa.probe_error`, measured at each validation of distillation) is e runs
-gain * error_reference / e (`effective_gain`), i.e. sigma_hat is read in units of the student's own error.
+`error_reference` makes the gain relative to the student: a student whose probe error on the expert's own actions
+(`csa.probe_error`, measured at each validation of distillation) is e runs gain * error_reference / e (`effective_gain`),
+i.e. sigma_hat is read in units of the student's own error. It is on in the method's rule (`ERROR_REFERENCE`), because a
+student's error is the task's scale of sigma_hat: a student that records none (distilled before its checkpoints kept it)
+runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule.
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, `extra_calls`). Rows whose level is 0 get
@@ -39,6 +41,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping, NamedTuple
 
@@ -68,10 +71,14 @@ GAIN = 0.5
 # facts: "30-level grid, level index 9"): <= 30 distinct levels per batch, so CSACopilot's per-alpha
 # constants stay cached (its LRU holds 32) and rows at one level share one graph call.
 GRID_LEVELS = 30
-# Off (0) in the method's rule; `adaptive_rule error_reference=E` studies the gain made relative to a student of probe
-# error E. The README's study used E = 0.0638, the lander demo student's (on which GAIN was chosen) median on 3,000
-# dataset rows; its checkpoint, measured on its validation rows, records 0.0673 (which would run gain 0.474 there).
-ERROR_REFERENCE = 0.0
+# The probe error the gain was chosen at: the lander demo student's (on which GAIN was chosen) median sigma_hat on 3,000
+# of its dataset rows' expert actions (its checkpoint, measured on its validation rows, records 0.0673: gain 0.474 there).
+# A student of probe error e runs GAIN * ERROR_REFERENCE / e, so that one constant carries the rule to other tasks'
+# students (whose errors are 2-3x lower on the ManiSkill tasks). Chosen once, never per task: at the paper's protocol
+# (10 x 30 reported episodes, the same episodes for both) on the peg's and charger's students, it beat the unscaled
+# rule in 10 of 14 (task, pilot, variant) cells, with 3 within noise and 1 below (README, "Three students of one
+# session"); 0 turns it off (the unscaled rule, the method's until 2026-12-22).
+ERROR_REFERENCE = 0.0638
 
 
 @dataclass(frozen=True)
@@ -83,10 +90,10 @@ class AdaptiveRule:
     alpha_min: float = 0.0
     alpha_max: float = 1.0
     grid_levels: int = GRID_LEVELS
-    # 0: sigma_hat read as it is. > 0: the gain is relative to a student whose probe error (its sigma_hat on the
-    # expert's own actions, `csa.probe_error`) is this value; a student of error e then runs gain * error_reference / e
-    # (`AdaptiveCSACopilot.effective_gain`): meant to carry the rule tuned on one student to other tasks' students (on the
-    # charger it overshoots: README, "The adaptive rule's constants across tasks").
+    # > 0: the gain is relative to a student whose probe error (its sigma_hat on the expert's own actions,
+    # `csa.probe_error`) is this value; a student of error e runs gain * error_reference / e
+    # (`AdaptiveCSACopilot.effective_gain`), which carries the rule tuned on the lander's student to other tasks'
+    # students. 0: sigma_hat read as it is (the unscaled rule).
     error_reference: float = ERROR_REFERENCE
 
     def __post_init__(self) -> None:
@@ -104,11 +111,12 @@ class AdaptiveRule:
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
-        if self.error_reference > 0 and self.probe_alpha != PROBE_ALPHA:
-            raise ValueError(f"AdaptiveRule.error_reference needs probe_alpha {PROBE_ALPHA}: students record their probe error at "
-                             f"that level only (csa.probe_error), got probe_alpha {self.probe_alpha}")
         if not self.is_constant and self.probe_alpha == 0.0:
             raise ValueError("AdaptiveRule.probe_alpha must be > 0: at alpha 0 the probe returns a_u and measures nothing")
+        if self.error_reference > 0 and self.probe_alpha != PROBE_ALPHA and not self.is_constant:
+            raise ValueError(f"AdaptiveRule.error_reference needs probe_alpha {PROBE_ALPHA}: students record their probe error at "
+                             f"that level only (csa.probe_error), got probe_alpha {self.probe_alpha}; to study another probe "
+                             "level, set error_reference=0 (the unscaled rule) as well")
 
     @classmethod
     def from_settings(cls, settings: "Mapping[str, Any] | None") -> "AdaptiveRule":
@@ -153,13 +161,20 @@ class AdaptiveRule:
 
 
 def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> float:
-    """The gain a copilot runs: `rule.gain`, or with `error_reference` the gain scaled to this student's probe error."""
+    """The gain a copilot runs: `rule.gain`, or with `error_reference` the gain scaled to this student's probe error.
+    A student that records no probe error runs `rule.gain` unscaled, with a warning that says how to scale it; a
+    recorded error that is not a finite positive number is an error."""
     if rule.error_reference == 0.0 or rule.is_constant:
         return rule.gain
-    if probe_error is None or not (math.isfinite(probe_error) and probe_error > 0):
-        raise ValueError(f"{name}: the rule's error_reference needs the student's probe error (csa.probe_error, measured at each "
-                         f"validation of distillation; older checkpoints lack it), got {probe_error!r}: re-distil the student, "
-                         "pass probe_error=, or set adaptive_rule error_reference=0")
+    if probe_error is None:
+        warnings.warn(f"{name}: this student records no probe error (csa.probe_error, measured at each validation of "
+                      f"distillation; older checkpoints lack it), so the rule's gain {rule.gain} runs unscaled by error_reference "
+                      f"{rule.error_reference}: re-distil the student or pass probe_error= to scale it, or set adaptive_rule "
+                      "error_reference=0 to silence this", UserWarning, stacklevel=3)
+        return rule.gain
+    if not (math.isfinite(probe_error) and probe_error > 0):
+        raise ValueError(f"{name}: the rule's error_reference needs a finite positive probe error (csa.probe_error), got "
+                         f"{probe_error!r}: re-distil the student, pass probe_error=, or set adaptive_rule error_reference=0")
     return rule.gain * rule.error_reference / probe_error
 
 

@@ -180,11 +180,11 @@ class ConsistencyStudent(TransitionModule):
     def probe_displacements(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """copilot name -> sigma_hat [B] of the adaptive copilots' probe on the expert's own actions (the data's):
         the displacement the rule reads as noise when there is none (`copilots.adaptive.noise_level`)."""
-        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
 
         out = {}
-        for dagger in (False, True) if self.forward_model is not None else (False,):
-            adaptive = AdaptiveCSACopilot(self.as_copilot(dagger))
+        for dagger in (False, True) if self.forward_model is not None else (False,):  # sigma_hat: the probe alone, no gain
+            adaptive = AdaptiveCSACopilot(self.as_copilot(dagger), AdaptiveRule(error_reference=0.0))
             with torch.no_grad():
                 out[adaptive.name] = adaptive.choose_alpha(batch["observation"].float(), batch["action"].float(), 1.0).sigma_hat
         return out
