@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import sys
 
 import pytest
 import torch
@@ -257,3 +259,47 @@ def test_config_copilot_alphas_follow_the_evaluated_copilots():
         plan_from_settings(TASK, 0, {}, {**settings, "copilot_alphas": {"csa-adaptve": [1.0]}})
     with pytest.raises(SystemExit, match="copilot_alphas"):
         plan_from_settings(TASK, 0, {}, {**settings, "copilot_alphas": {"csa-joint": 0.1}})
+
+
+def _running(pid: int) -> bool:
+    """Whether `pid` is a live process (a zombie, exited but not reaped by its new parent, is not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_evaluations_workers_stop_with_it(tmp_path):
+    """`--workers N`: when the evaluation is killed (SIGKILL: no cleanup runs), its spawn workers stop too, even one in
+    the middle of a unit, instead of running out their queue as orphans that hold the cores a rerun needs."""
+    import subprocess
+    import textwrap
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent("""
+        import os, time
+        from csa_lightning.evaluation.protocol import _process_pool
+        if __name__ == "__main__":
+            pool = _process_pool(1)
+            print(pool.submit(os.getpid).result(), flush=True)
+            pool.submit(time.sleep, 120)  # a long unit, in flight when the parent dies
+            time.sleep(120)
+    """))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        assert _running(worker)
+        time.sleep(0.5)  # the sleeping unit has reached the worker
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 60  # it polls every PARENT_POLL_S (1 s); 60 s allows for loaded CI machines
+    while _running(worker) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    alive = _running(worker)
+    if alive:
+        os.kill(worker, 9)
+    assert not alive, "the worker outlived its killed evaluation"

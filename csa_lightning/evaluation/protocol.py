@@ -104,11 +104,32 @@ def run_unit(plan: EvaluationPlan, unit: Unit) -> RolloutResult:
     return _RUNNERS[key].run(unit)
 
 
+# How often (s) a worker checks that the evaluation that started it is still running: once it is gone (killed, e.g.
+# SIGKILL or a session's end), its workers stop within this time instead of running out their queued units as orphans.
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent(parent: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Worker initializer: a daemon thread ends this worker when its parent is gone (the worker is re-parented, so
+    `getppid` changes). A killed parent runs no cleanup, and a spawn worker would otherwise finish every unit already
+    queued to it, holding the cores that a rerun (which resumes from the kept units) needs."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)  # nothing of this worker's is lost: a unit is kept only once the parent has its result
+
+    threading.Thread(target=watch, name="csa-parent-watch", daemon=True).start()
+
+
 def _process_pool(workers: int) -> Executor:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_exit_with_parent, initargs=(os.getpid(),))
 
 
 def run_units(plan: EvaluationPlan, units: Sequence[Unit], runner: UnitRunner | None, executor: Executor | None, bar: Any,
