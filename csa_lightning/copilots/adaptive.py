@@ -90,10 +90,7 @@ class AdaptiveRule:
     alpha_min: float = 0.0
     alpha_max: float = 1.0
     grid_levels: int = GRID_LEVELS
-    # > 0: the gain is relative to a student whose probe error (its sigma_hat on the expert's own actions,
-    # `csa.probe_error`) is this value; a student of error e runs gain * error_reference / e
-    # (`AdaptiveCSACopilot.effective_gain`), which carries the rule tuned on the lander's student to other tasks'
-    # students. 0: sigma_hat read as it is (the unscaled rule).
+    # the probe error the gain is relative to (`ERROR_REFERENCE`, `effective_gain`); 0: the unscaled rule
     error_reference: float = ERROR_REFERENCE
 
     def __post_init__(self) -> None:
