@@ -11,7 +11,8 @@ import torch
 
 from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
 from csa_lightning.copilots.adaptive import (ERROR_REFERENCE, GAIN, PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
-                                             rule_alpha, sigma_to_alpha)
+                                             restore_magnitude, rule_alpha, sigma_to_alpha)
+from csa_lightning.runtime.adaptive import AdaptiveTable
 from csa_lightning.diffusion import edm
 from csa_lightning.envs import env_spec
 from csa_lightning.evaluation.copilots import build_copilots
@@ -161,6 +162,9 @@ def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, mo
     ({"gain": float("nan")}, "gain must be a finite number"),
     ({"grid_levels": 1}, "grid_levels must be an integer in"),
     ({"probe_alpha": 0.0}, "probe_alpha must be > 0"),
+    ({"restore_max": 0.5}, "restore_max must be a finite number >= 1"),
+    ({"restore_max": float("inf")}, "restore_max must be a finite number >= 1"),
+    ({"restore_cos": 0.0}, "restore_cos must be a number in"),
 ])
 def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -367,3 +371,52 @@ def test_error_reference_scales_the_gain_to_the_students_probe_error(csa):
         AdaptiveRule(error_reference=-1.0)
     assert AdaptiveCSACopilot(csa, AdaptiveRule(alpha_min=0.3, alpha_max=0.3,
                                                 error_reference=0.05)).effective_gain == AdaptiveRule().gain  # a constant rule needs no probe
+
+
+RESTORING = AdaptiveRule(restore_max=5.0)
+
+
+def test_restoration_lengthens_only_an_aligned_shorter_action_and_at_most_restore_max():
+    probe = torch.tensor([[0.4, -0.8], [0.4, -0.8], [0.4, -0.8], [0.4, -0.8], [0.4, -0.8], [0.4, -0.8]])
+    user = torch.tensor([[0.1, -0.2],     # a quarter of the probe: k = 4
+                         [0.04, -0.08],   # a tenth: k capped at 5
+                         [0.8, 0.4],      # orthogonal: untouched
+                         [0.8, -1.6],     # longer than the probe: never shortened
+                         [0.0, 0.0],      # nothing to lengthen
+                         [0.3, -0.3]])    # cos 0.95 to the probe: lengthened along its own direction
+    k = restore_magnitude(user, probe, RESTORING)
+    expected_last = float((user[5] * probe[5]).sum() / (user[5] * user[5]).sum())
+    np.testing.assert_allclose(k.numpy(), [4.0, 5.0, 1.0, 1.0, 1.0, expected_last], rtol=1e-6)
+    assert torch.equal(restore_magnitude(user, probe, AdaptiveRule(restore_max=5.0, restore_cos=0.99)),
+                       torch.tensor([4.0, 5.0, 1.0, 1.0, 1.0, 1.0]))  # cos 0.95 is below a 0.99 threshold
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+def test_a_restoring_rule_denoises_the_restored_action_at_each_rows_alpha(csa, dagger):
+    copilot = AdaptiveCSACopilot(csa[dagger], RESTORING)
+    s, a = batch(32, seed=4)
+    out = copilot.act(s, a, 1.0)
+    choice = copilot.last_choice
+    restored = choice.restored.numpy()
+    n = csa[dagger].normalizer
+    assert (restored >= n.action_min.numpy() - 1e-7).all() and (restored <= n.action_max.numpy() + 1e-7).all()
+    assert ((choice.alpha >= 0) & (choice.alpha <= 1)).all()
+    for i, alpha in enumerate(choice.alpha.tolist()):  # CSA itself, on the restored action
+        np.testing.assert_allclose(out[i], csa[dagger].act(s[i], restored[i], alpha), atol=1e-6, err_msg=f"row {i}")
+    np.testing.assert_array_equal(copilot.act(s, a, 1.0), out)  # deterministic
+    k = restore_magnitude(torch.from_numpy(a), choice.probe, RESTORING)  # the restored action is a_u lengthened by k
+    np.testing.assert_allclose(restored, np.clip(a * k.numpy()[:, None], n.action_min.numpy(), n.action_max.numpy()), atol=1e-7)
+    assert AdaptiveCSACopilot(csa[dagger]).choose_alpha(torch.from_numpy(s), torch.from_numpy(a), 1.0).restored is None  # off by default
+
+
+def test_the_runtime_restores_as_the_torch_rule_does(csa):
+    copilot = AdaptiveCSACopilot(csa[False], RESTORING)
+    table = AdaptiveTable.from_metadata(json.loads(json.dumps(copilot.table())), copilot.action_dim)
+    s, a = batch(256, seed=5, scale=0.3)
+    copilot.act(s, a, 1.0)
+    choice = copilot.last_choice
+    probe = choice.probe.numpy()
+    np.testing.assert_allclose(table.restore(a, probe), choice.restored.numpy(), atol=1e-6)
+    assert (table.choose(table.restore(a, probe), probe, 1.0) == choice.alpha.numpy()).mean() > 0.99
+    off = AdaptiveTable.from_metadata(json.loads(json.dumps(AdaptiveCSACopilot(csa[False]).table())), copilot.action_dim)
+    assert table.restores and not off.restores

@@ -280,24 +280,28 @@ def exported_adaptive(exported):
     ckpts, _ = exported
     root = Path(ckpts["student"]).parent
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
-             "gain1": str(root / "gain1.onnx")}
+             "gain1": str(root / "gain1.onnx"), "restore": str(root / "restore.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
+    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "restore_max=5", "--out", paths["restore"]])
     return ckpts, paths
 
 
-@pytest.mark.parametrize("name", ["csa-adaptive", "csa-dagger-adaptive"])
-def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name):
-    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+@pytest.mark.parametrize("name, path, rule", [("csa-adaptive", "csa-adaptive", None), ("csa-dagger-adaptive", "csa-dagger-adaptive", None),
+                                              ("csa-dagger-adaptive", "restore", {"restore_max": 5.0})])
+def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name, path, rule):
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
 
     ckpts, paths = exported_adaptive
-    runtime = OnnxCopilot(paths[name])
+    runtime = OnnxCopilot(paths[path])
     assert runtime.name == name and runtime.nfe(0.5) == 2 and runtime.nfe(0.0) == 0
+    assert runtime.adaptive.restores == (rule is not None)
     dagger = name == "csa-dagger-adaptive"
     state, action = sample_inputs(torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES, seed=5)
     for scripted in (True, False):
-        reference = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], dagger=dagger, scripted=scripted)
+        reference = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], dagger=dagger, scripted=scripted,
+                                                       rule=AdaptiveRule.from_settings(rule))
         for cap in ADAPTIVE_CAPS:
             out, expected = runtime.act(state, action, cap), reference.act(state, action, cap)
             chosen, torch_alpha = runtime.last_alpha, reference.last_choice.alpha.numpy()

@@ -16,6 +16,11 @@ is equally noisy. Here that noise level is *estimated* per action, in two studen
    CSA itself at that row's alpha. An expert-like action (sigma_hat ~ 0.1) is left nearly untouched
    (alpha ~ 0.17, c_skip ~ 0.99), a random one (sigma_hat ~ 0.6-1.2 on the lander) gets alpha ~ 0.3-0.35.
 
+Optionally (`AdaptiveRule.restore_max` > 1, `restore_magnitude`), between 1 and 2 an action that points where the probe
+points but is shorter is first lengthened onto the probe's magnitude along its own direction (raw units, within the
+data's action range), and steps 1-2 read the rest of its displacement as noise: a slowed action's flaw is a bias
+along the expert's direction, which the noise estimate alone reads as noise and answers with more assistance.
+
 Meaning of the `alpha` argument of `act`: an upper bound on the per-row alpha (alpha = 1: the rule
 alone decides; alpha = 0: no assistance, as for every copilot). The chosen alpha stays in [0, 1].
 
@@ -79,6 +84,15 @@ GRID_LEVELS = 30
 # rule in 10 of 14 (task, pilot, variant) cells, with 3 within noise and 1 below (README, "Three students of one
 # session"); 0 turns it off (the unscaled rule, the method's until 2026-12-22).
 ERROR_REFERENCE = 0.0638
+# Magnitude restoration (`restore_magnitude`): a user action that points where the probe points (cosine >= RESTORE_COS)
+# but is shorter is read as a timid action, not a noisy one, and lengthened onto the probe's magnitude, at most
+# RESTORE_MAX times (1: off). The slow pilot's flaw is a bias along the expert's own direction (README, "Two weak spots":
+# a fix has to raise the slowed action's magnitude, not add a smaller shift), which the noise estimate alone reads as
+# noise and answers with more assistance. Set a priori, not on success rates: 0.9 (about 25 degrees) lies above the
+# cosine of the noisy pilot's random actions to the expert's (<= 0.65 in expectation on the 7-D ManiSkill actions),
+# and 5 restores the slowest pilot of our configs (eps 0.78, factor 0.22) to within 10 %.
+RESTORE_COS = 0.9
+RESTORE_MAX = 1.0
 
 
 @dataclass(frozen=True)
@@ -92,6 +106,9 @@ class AdaptiveRule:
     grid_levels: int = GRID_LEVELS
     # the probe error the gain is relative to (`ERROR_REFERENCE`, `effective_gain`); 0: the unscaled rule
     error_reference: float = ERROR_REFERENCE
+    # magnitude restoration (`RESTORE_COS`, `restore_magnitude`): the largest lengthening of an aligned action; 1: off
+    restore_max: float = RESTORE_MAX
+    restore_cos: float = RESTORE_COS
 
     def __post_init__(self) -> None:
         for name in ("probe_alpha", "alpha_min", "alpha_max"):
@@ -105,6 +122,11 @@ class AdaptiveRule:
         if isinstance(self.error_reference, bool) or not isinstance(self.error_reference, (int, float)) or not (
                 math.isfinite(self.error_reference) and self.error_reference >= 0.0):
             raise ValueError(f"AdaptiveRule.error_reference must be a finite number >= 0 (0: off), got {self.error_reference!r}")
+        if isinstance(self.restore_max, bool) or not isinstance(self.restore_max, (int, float)) or not (
+                math.isfinite(self.restore_max) and self.restore_max >= 1.0):
+            raise ValueError(f"AdaptiveRule.restore_max must be a finite number >= 1 (1: off), got {self.restore_max!r}")
+        if isinstance(self.restore_cos, bool) or not isinstance(self.restore_cos, (int, float)) or not 0.0 < self.restore_cos <= 1.0:
+            raise ValueError(f"AdaptiveRule.restore_cos must be a number in (0, 1], got {self.restore_cos!r}")
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
@@ -192,6 +214,19 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
+def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
+    """k [B] >= 1: how much to lengthen each user action (raw units) so that it reaches the probe along its own direction.
+
+    k = <a_u, a_p> / ||a_u||^2 (the least-squares scale of a_u onto a_p), clamped to [1, restore_max], where the two
+    point the same way (cos(a_u, a_p) >= restore_cos); 1 elsewhere (and for a zero action). A slowed action c * a_e
+    (the slow pilot) gets ~ 1 / c; a noisy one, pointing elsewhere, keeps its length and is left to the noise rule."""
+    dot = (user_action * probe).sum(-1)
+    user_sq = (user_action * user_action).sum(-1)
+    aligned = (dot >= rule.restore_cos * torch.sqrt(user_sq * (probe * probe).sum(-1))) & (user_sq > 0)
+    k = (dot / user_sq.clamp_min(torch.finfo(user_action.dtype).tiny)).clamp(1.0, rule.restore_max)
+    return torch.where(aligned, k, torch.ones_like(k))
+
+
 def sigma_to_alpha(sigma: Tensor, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
     """The inverse of `edm.alpha_to_sigma` (paper eq. A.1 with i / (T - 1) = 1 - alpha), elementwise:
     alpha = (sigma^(1/rho) - sigma_min^(1/rho)) / (sigma_max^(1/rho) - sigma_min^(1/rho)), sigma clamped
@@ -240,11 +275,13 @@ def level_alpha(sigma_hat: Tensor, thresholds: Tensor, levels: Tensor, cap: floa
 
 class AlphaChoice(NamedTuple):
     """What the rule chose for a batch: alpha [B] (float64), sigma_hat [B] and the probe's action [B, A]
-    (both None for a constant rule, which makes no probe call)."""
+    (both None for a constant rule, which makes no probe call); `restored` [B, A]: the user actions after
+    `restore_magnitude`, what CSA then denoises (None when the rule does not restore)."""
 
     alpha: Tensor
     sigma_hat: Tensor | None
     probe: Tensor | None
+    restored: Tensor | None = None
 
 
 class AdaptiveCSACopilot(Copilot):
@@ -285,14 +322,21 @@ class AdaptiveCSACopilot(Copilot):
         if intent is None:
             intent = self.csa.intent(state, user_action)
         probe = self.csa.act_given_intent(state, user_action, rule.probe_alpha, intent)
-        sigma_hat = ((user_action - probe) * self._scale).norm(dim=-1)  # `noise_level` of the normalised actions
-        return AlphaChoice(level_alpha(sigma_hat, self._thresholds, self._levels, cap), sigma_hat, probe)
+        restored = None
+        if rule.restore_max > 1.0:  # a timid action lengthened first, its remaining displacement read as noise
+            n = self.csa.normalizer
+            restored = torch.maximum(torch.minimum(user_action * restore_magnitude(user_action, probe, rule)[:, None], n.action_max),
+                                     n.action_min)
+        sigma_hat = (((user_action if restored is None else restored) - probe) * self._scale).norm(dim=-1)  # `noise_level`, normalised
+        return AlphaChoice(level_alpha(sigma_hat, self._thresholds, self._levels, cap), sigma_hat, probe, restored)
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
         # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call
         intent = None if self.rule.is_constant else self.csa.intent(state, user_action)
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
+        if choice.restored is not None:  # CSA denoises the restored action; the probe (of a_u) is not its output
+            user_action, probe = choice.restored, None
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
             return self._at(state, user_action, levels[0], probe, intent)
@@ -317,7 +361,8 @@ class AdaptiveCSACopilot(Copilot):
         export's `csa.adaptive`): this copilot's own lookup and scale, so that the runtime recomputes nothing."""
         return {"rule": self.rule.to_dict(), "probe_error": self.probe_error, "effective_gain": self.effective_gain,
                 "probe_alpha": self.rule.probe_alpha, "thresholds": self._thresholds.tolist(),
-                "levels": self._levels.tolist(), "scale": self._scale.tolist()}
+                "levels": self._levels.tolist(), "scale": self._scale.tolist(),
+                "action_min": self.csa.normalizer.action_min.tolist(), "action_max": self.csa.normalizer.action_max.tolist()}
 
     def sigma(self, alpha: float) -> float:
         """The noise level CSA denoises from at `alpha` (the student's schedule): the cap's, or a chosen level's."""
@@ -335,4 +380,4 @@ class AdaptiveCSACopilot(Copilot):
 
 
 __all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "probe_error_at", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
-           "noise_level", "rule_alpha", "sigma_to_alpha"]
+           "noise_level", "restore_magnitude", "rule_alpha", "sigma_to_alpha", "RESTORE_COS", "RESTORE_MAX"]

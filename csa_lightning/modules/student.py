@@ -184,7 +184,7 @@ class ConsistencyStudent(TransitionModule):
 
         out = {}
         for dagger in (False, True) if self.forward_model is not None else (False,):  # sigma_hat: the probe alone, no gain
-            adaptive = AdaptiveCSACopilot(self.as_copilot(dagger), AdaptiveRule(error_reference=0.0))
+            adaptive = AdaptiveCSACopilot(self.as_copilot(dagger), AdaptiveRule(error_reference=0.0, restore_max=1.0))
             with torch.no_grad():
                 out[adaptive.name] = adaptive.choose_alpha(batch["observation"].float(), batch["action"].float(), 1.0).sigma_hat
         return out

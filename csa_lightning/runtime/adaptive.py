@@ -1,8 +1,9 @@
 """The adaptive copilots' per-row alpha on numpy, for an exported graph (`export --adaptive`).
 
 `csa_lightning.copilots.adaptive.AdaptiveCSACopilot._act` without torch: one probe call of the graph at
-sigma(probe_alpha), sigma_hat = ||(a_u - a_probe) * scale||_2 per row (the normalised RMS displacement,
-`noise_level`), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`),
+sigma(probe_alpha), the rule's magnitude restoration where it is on (`restore_magnitude`: an action aligned with
+the probe lengthened onto it, within the data's action range), sigma_hat = ||(a_u - a_probe) * scale||_2 per row
+(the normalised RMS displacement, `noise_level`, of the restored action), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`),
 then one call per distinct level (level 0: a copy of a_u; the probe level: the probe's output).
 
 The lookup (thresholds, levels) and the per-dimension scale are not recomputed here: the export writes
@@ -31,7 +32,14 @@ class AdaptiveTable:
     thresholds: np.ndarray  # [K - 1] float32, increasing (+inf: gain 0; JSON null)
     levels: np.ndarray  # [K] float64, in [0, 1]
     scale: np.ndarray  # [A] float32
-    rule: Mapping[str, Any]  # the AdaptiveRule's constants, for the record
+    rule: Mapping[str, Any]  # the AdaptiveRule's constants (restore_max / restore_cos are applied from here)
+    action_min: np.ndarray | None = None  # [A] float32: the data's action range, the restored action's bounds
+    action_max: np.ndarray | None = None
+
+    @property
+    def restores(self) -> bool:
+        """Whether the rule lengthens aligned actions (`restore_magnitude`; exports before it have no such constant)."""
+        return float(self.rule.get("restore_max", 1.0)) > 1.0
 
     @property
     def constant(self) -> bool:
@@ -42,19 +50,35 @@ class AdaptiveTable:
     def from_metadata(cls, meta: Mapping[str, Any], action_dim: int, source: str = "the model") -> "AdaptiveTable":
         try:
             thresholds = [math.inf if t is None else float(t) for t in meta["thresholds"]]  # the export writes inf as null
+            bounds = [None if meta.get(k) is None else np.asarray(meta[k], np.float32) for k in ("action_min", "action_max")]
             table = cls(float(meta["probe_alpha"]), np.asarray(thresholds, np.float32),
-                        np.asarray(meta["levels"], np.float64), np.asarray(meta["scale"], np.float32), dict(meta["rule"]))
+                        np.asarray(meta["levels"], np.float64), np.asarray(meta["scale"], np.float32), dict(meta["rule"]), *bounds)
+            restore = (float(table.rule.get("restore_max", 1.0)), float(table.rule.get("restore_cos", 1.0)))
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{source} has an unreadable csa.adaptive entry ({err!r}): re-export it with `export --adaptive`") from None
         t, levels, scale = table.thresholds, table.levels, table.scale
         if (levels.ndim != 1 or t.shape != (levels.size - 1,) or scale.shape != (action_dim,) or np.isnan(t).any()
                 or np.any(np.diff(t) < 0) or not np.isfinite(levels).all() or not np.isfinite(scale).all() or not (scale > 0).all()
-                or not (0.0 <= levels.min() and levels.max() <= 1.0)):
+                or not (0.0 <= levels.min() and levels.max() <= 1.0)
+                or not (np.isfinite(restore).all() and restore[0] >= 1.0 and 0.0 < restore[1] <= 1.0)
+                or (table.restores and any(b is None or b.shape != (action_dim,) or not np.isfinite(b).all()
+                                           for b in (table.action_min, table.action_max)))):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
         return table
 
+    def restore(self, user_action: np.ndarray, probe: np.ndarray) -> np.ndarray:
+        """The user actions after `restore_magnitude` (the torch rule's, in float32), within the data's action range."""
+        dot = (user_action * probe).sum(-1, dtype=np.float32)
+        user_sq = (user_action * user_action).sum(-1, dtype=np.float32)
+        probe_sq = (probe * probe).sum(-1, dtype=np.float32)
+        aligned = (dot >= np.float32(self.rule["restore_cos"]) * np.sqrt(user_sq * probe_sq)) & (user_sq > 0)
+        k = np.clip(dot / np.maximum(user_sq, np.finfo(np.float32).tiny), 1.0, self.rule["restore_max"]).astype(np.float32)
+        k = np.where(aligned, k, np.float32(1.0))
+        return np.maximum(np.minimum(user_action * k[:, None], self.action_max), self.action_min)
+
     def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float) -> np.ndarray:
-        """alpha [B] (float64) of each row (`AdaptiveCSACopilot.choose_alpha` after its probe call)."""
+        """alpha [B] (float64) of each row (`AdaptiveCSACopilot.choose_alpha` after its probe call); `user_action`:
+        the restored action where the rule restores."""
         sigma_hat = np.sqrt(np.square((user_action - probe) * self.scale).sum(axis=-1, dtype=np.float32))
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
         return np.minimum(alpha, cap) if cap < 1.0 else alpha
@@ -67,7 +91,11 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
         probe, alpha = None, np.full(user_action.shape[0], min(float(table.levels[0]), cap))
     else:
         probe = call(state, user_action, table.probe_alpha)
-        alpha = table.choose(user_action, probe, cap)
+        if table.restores:  # CSA denoises the restored action; the probe (of a_u) is not its output
+            user_action = table.restore(user_action, probe)
+            alpha, probe = table.choose(user_action, probe, cap), None
+        else:
+            alpha = table.choose(user_action, probe, cap)
 
     def at(level: float, rows: np.ndarray | slice) -> np.ndarray:
         if level == 0.0:
