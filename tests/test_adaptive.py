@@ -23,6 +23,7 @@ from helpers import tiny_checkpoints
 
 torch.set_num_threads(1)
 SCHEDULE = (edm.SIGMA_MIN, edm.SIGMA_MAX, edm.RHO)
+NO_RESTORE = AdaptiveRule(restore_max=1.0)  # the rule without magnitude restoration
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +97,7 @@ def test_chosen_alpha_is_in_the_unit_interval_below_the_cap_and_deterministic(cs
 
 @pytest.mark.parametrize("dagger", [False, True])
 def test_each_row_is_csa_at_its_own_alpha(csa, dagger):
-    copilot = AdaptiveCSACopilot(csa[dagger])
+    copilot = AdaptiveCSACopilot(csa[dagger], NO_RESTORE)  # the restoring rule's rows: test_a_restoring_rule_denoises_...
     s, a = batch(32, seed=1)
     out = copilot.act(s, a, 1.0)
     for i, alpha in enumerate(copilot.last_choice.alpha.tolist()):
@@ -119,7 +120,8 @@ def test_a_constant_rule_is_the_fixed_csa_copilot(csa, dagger, constant):
 def test_nfe_counts_the_probe_and_the_assisting_call(csa):
     plain, dagger = AdaptiveCSACopilot(csa[False]), AdaptiveCSACopilot(csa[True])
     assert (plain.nfe(0.0), plain.nfe(0.5), plain.extra_calls(0.5)) == (0, 2, 0)
-    assert (dagger.nfe(0.5), dagger.extra_calls(0.5), dagger.extra_calls(0.0)) == (2, 1, 0)  # the forward model once per act
+    assert (dagger.nfe(0.5), dagger.extra_calls(0.5), dagger.extra_calls(0.0)) == (2, 2, 0)  # the restored action's intent too
+    assert AdaptiveCSACopilot(csa[True], NO_RESTORE).extra_calls(0.5) == 1  # the forward model once per act
     assert (plain.name, dagger.name) == (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE)
     s, a = batch(3)
     np.testing.assert_array_equal(plain.act(s, a, 0.0), a)  # alpha 0: the user's action, as every copilot
@@ -139,9 +141,11 @@ def test_a_given_intent_is_the_intent_the_call_would_compute(ckpts, scripted):
         torch.testing.assert_close(dagger.act_given_intent(s[:5], a[:5], alpha, intent[:5]), dagger._act(s[:5], a[:5], alpha), atol=1e-6, rtol=0)
 
 
-def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, monkeypatch):
+@pytest.mark.parametrize("rule, intents", [(AdaptiveRule(restore_max=1.0), 1), (AdaptiveRule(), 2)])
+def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, monkeypatch, rule, intents):
+    """Once for the probe and the chosen level's call; once more, for the restored action, when the rule restores."""
     inner = csa[True].with_dagger(True)
-    copilot = AdaptiveCSACopilot(inner)
+    copilot = AdaptiveCSACopilot(inner, rule)
     s, a = batch(32, seed=4)
     reference = copilot.act(s[:1], a[:1], 1.0)
     calls = {"intent": 0, "act": 0}
@@ -149,10 +153,13 @@ def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, mo
     monkeypatch.setattr(inner, "intent", lambda *x: calls.__setitem__("intent", calls["intent"] + 1) or intent(*x))
     monkeypatch.setattr(inner, "_act", lambda *x: calls.__setitem__("act", calls["act"] + 1) or act(*x))  # would rerun it
     out = copilot.act(s, a, 1.0)
-    assert calls == {"intent": 1, "act": 0} and len(torch.unique(copilot.last_choice.alpha)) > 1
+    choice = copilot.last_choice
+    assert calls == {"intent": intents, "act": 0} and len(torch.unique(choice.alpha)) > 1
+    assert copilot.extra_calls(1.0) == intents
     np.testing.assert_array_equal(copilot.act(s[:1], a[:1], 1.0), reference)  # batch 1: the same bits as before
-    for i, alpha in enumerate(copilot.last_choice.alpha.tolist()):  # and every row is CSA-dagger at its alpha
-        np.testing.assert_allclose(out[i], csa[True].act(s[i], a[i], alpha), atol=1e-6)
+    denoised = a if choice.restored is None else choice.restored.numpy()  # what CSA-dagger denoises, with its own intent
+    for i, alpha in enumerate(choice.alpha.tolist()):  # and every row is CSA-dagger at its alpha
+        np.testing.assert_allclose(out[i], csa[True].act(s[i], denoised[i], alpha), atol=1e-6)
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -406,17 +413,28 @@ def test_a_restoring_rule_denoises_the_restored_action_at_each_rows_alpha(csa, d
     np.testing.assert_array_equal(copilot.act(s, a, 1.0), out)  # deterministic
     k = restore_magnitude(torch.from_numpy(a), choice.probe, RESTORING)  # the restored action is a_u lengthened by k
     np.testing.assert_allclose(restored, np.clip(a * k.numpy()[:, None], n.action_min.numpy(), n.action_max.numpy()), atol=1e-7)
-    assert AdaptiveCSACopilot(csa[dagger]).choose_alpha(torch.from_numpy(s), torch.from_numpy(a), 1.0).restored is None  # off by default
+    assert AdaptiveCSACopilot(csa[dagger]).choose_alpha(torch.from_numpy(s), torch.from_numpy(a), 1.0).restored is not None  # on by default
+    off = AdaptiveCSACopilot(csa[dagger], AdaptiveRule(restore_max=1.0))
+    assert off.choose_alpha(torch.from_numpy(s), torch.from_numpy(a), 1.0).restored is None
 
 
 def test_the_runtime_restores_as_the_torch_rule_does(csa):
     copilot = AdaptiveCSACopilot(csa[False], RESTORING)
     table = AdaptiveTable.from_metadata(json.loads(json.dumps(copilot.table())), copilot.action_dim)
     s, a = batch(256, seed=5, scale=0.3)
-    copilot.act(s, a, 1.0)
+    rng = np.random.default_rng(6)
+    probe = a / rng.uniform(0.2, 1.0, size=(256, 1)).astype(np.float32)  # aligned: each a slowed copy of its probe ...
+    probe[128:] += rng.normal(0, 0.3, size=(128, 2)).astype(np.float32)  # ... or, for half the rows, not quite
+    n = copilot.csa.normalizer
+    k = restore_magnitude(torch.from_numpy(a), torch.from_numpy(probe), RESTORING)
+    expected = torch.maximum(torch.minimum(torch.from_numpy(a) * k[:, None], n.action_max), n.action_min).numpy()
+    assert (k[:128] > 1).all() and (k[128:] == 1).any()
+    np.testing.assert_allclose(table.restore(a, probe), expected, atol=1e-6)
+    copilot.act(s, a, 1.0)  # and over the student's own probe, the chosen alphas agree
     choice = copilot.last_choice
-    probe = choice.probe.numpy()
-    np.testing.assert_allclose(table.restore(a, probe), choice.restored.numpy(), atol=1e-6)
-    assert (table.choose(table.restore(a, probe), probe, 1.0) == choice.alpha.numpy()).mean() > 0.99
-    off = AdaptiveTable.from_metadata(json.loads(json.dumps(AdaptiveCSACopilot(csa[False]).table())), copilot.action_dim)
+    restored = table.restore(a, choice.probe.numpy())
+    np.testing.assert_allclose(restored, choice.restored.numpy(), atol=1e-6)
+    assert (table.choose(restored, choice.probe.numpy(), 1.0) == choice.alpha.numpy()).mean() > 0.99
+    off = AdaptiveTable.from_metadata(json.loads(json.dumps(AdaptiveCSACopilot(csa[False], AdaptiveRule(restore_max=1.0)).table())),
+                                      copilot.action_dim)
     assert table.restores and not off.restores

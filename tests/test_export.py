@@ -280,23 +280,23 @@ def exported_adaptive(exported):
     ckpts, _ = exported
     root = Path(ckpts["student"]).parent
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
-             "gain1": str(root / "gain1.onnx"), "restore": str(root / "restore.onnx")}
+             "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
-    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "restore_max=5", "--out", paths["restore"]])
+    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "restore_max=1", "--out", paths["no_restore"]])
     return ckpts, paths
 
 
 @pytest.mark.parametrize("name, path, rule", [("csa-adaptive", "csa-adaptive", None), ("csa-dagger-adaptive", "csa-dagger-adaptive", None),
-                                              ("csa-dagger-adaptive", "restore", {"restore_max": 5.0})])
+                                              ("csa-dagger-adaptive", "no_restore", {"restore_max": 1.0})])
 def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name, path, rule):
     from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
 
     ckpts, paths = exported_adaptive
     runtime = OnnxCopilot(paths[path])
     assert runtime.name == name and runtime.nfe(0.5) == 2 and runtime.nfe(0.0) == 0
-    assert runtime.adaptive.restores == (rule is not None)
+    assert runtime.adaptive.restores == (rule is None)  # the method's rule restores; restore_max=1 does not
     dagger = name == "csa-dagger-adaptive"
     state, action = sample_inputs(torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES, seed=5)
     for scripted in (True, False):

@@ -16,9 +16,9 @@ is equally noisy. Here that noise level is *estimated* per action, in two studen
    CSA itself at that row's alpha. An expert-like action (sigma_hat ~ 0.1) is left nearly untouched
    (alpha ~ 0.17, c_skip ~ 0.99), a random one (sigma_hat ~ 0.6-1.2 on the lander) gets alpha ~ 0.3-0.35.
 
-Optionally (`AdaptiveRule.restore_max` > 1, `restore_magnitude`), between 1 and 2 an action that points where the probe
+Between 1 and 2 (`restore_magnitude`; `AdaptiveRule.restore_max` = 1 turns it off), an action that points where the probe
 points but is shorter is first lengthened onto the probe's magnitude along its own direction (raw units, within the
-data's action range), and steps 1-2 read the rest of its displacement as noise: a slowed action's flaw is a bias
+data's action range), and step 2 reads the rest of its displacement as noise: a slowed action's flaw is a bias
 along the expert's direction, which the noise estimate alone reads as noise and answers with more assistance.
 
 Meaning of the `alpha` argument of `act`: an upper bound on the per-row alpha (alpha = 1: the rule
@@ -37,7 +37,8 @@ student's error is the task's scale of sigma_hat: a student that records none (d
 runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule.
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
-1; CSA-dagger: the forward model once per act, its intent shared by both calls, `extra_calls`). Rows whose level is 0 get
+1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
+when the rule restores, `extra_calls`). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
 """
@@ -88,11 +89,15 @@ ERROR_REFERENCE = 0.0638
 # but is shorter is read as a timid action, not a noisy one, and lengthened onto the probe's magnitude, at most
 # RESTORE_MAX times (1: off). The slow pilot's flaw is a bias along the expert's own direction (README, "Two weak spots":
 # a fix has to raise the slowed action's magnitude, not add a smaller shift), which the noise estimate alone reads as
-# noise and answers with more assistance. Set a priori, not on success rates: 0.9 (about 25 degrees) lies above the
-# cosine of the noisy pilot's random actions to the expert's (<= 0.65 in expectation on the 7-D ManiSkill actions),
-# and 5 restores the slowest pilot of our configs (eps 0.78, factor 0.22) to within 10 %.
+# noise and answers with more assistance. Both constants were set a priori, not on success rates: 0.9 (about 25
+# degrees) is a cosine that a uniformly random 7-D action (the noisy pilot's on ManiSkill) reaches to a given direction
+# with probability below 0.3 % (12-16 % in the lander's 2-D), and 5 restores the slowest pilot of our configs (eps 0.78,
+# factor 0.22) to within 10 %. On since 2026-12-22 (third session), after the paper's protocol (10 x 30 reported
+# episodes, the same episodes with and without it; README, "The slow pilot's bias, restored"): the slow pilot went from
+# 0.3 to 98.0 % (peg, csa-adaptive), 0.7 to 28.0 % (peg, dagger), 92.7 to 96.7 / 96.0 to 98.7 % (lander), and no other
+# (task, pilot, variant) cell moved beyond noise. `restore_max=1` is the rule without it.
 RESTORE_COS = 0.9
-RESTORE_MAX = 1.0
+RESTORE_MAX = 5.0
 
 
 @dataclass(frozen=True)
@@ -335,8 +340,9 @@ class AdaptiveCSACopilot(Copilot):
         intent = None if self.rule.is_constant else self.csa.intent(state, user_action)
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
-        if choice.restored is not None:  # CSA denoises the restored action; the probe (of a_u) is not its output
-            user_action, probe = choice.restored, None
+        if choice.restored is not None:  # CSA denoises the restored action; the probe (of a_u) is not its output, and
+            user_action, probe = choice.restored, None  # CSA-dagger reads the restored action's intent (as the export's graph)
+            intent = None if intent is None else self.csa.intent(state, user_action)
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
             return self._at(state, user_action, levels[0], probe, intent)
@@ -375,8 +381,11 @@ class AdaptiveCSACopilot(Copilot):
         return 1 if self.rule.is_constant else 2
 
     def extra_calls(self, alpha: float) -> int:
-        """CSA-dagger's forward model: once per act, shared by the probe and the chosen level's call."""
-        return int(self.csa.dagger and self.nfe(alpha) > 0)
+        """CSA-dagger's forward model: once per act, shared by the probe and the chosen level's call, and once more for
+        the restored action's intent when the rule restores (`restore_max` > 1)."""
+        if not (self.csa.dagger and self.nfe(alpha) > 0):
+            return 0
+        return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 else 1
 
 
 __all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "probe_error_at", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
