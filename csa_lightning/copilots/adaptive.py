@@ -95,7 +95,8 @@ ERROR_REFERENCE = 0.0638
 # factor 0.22) to within 10 %. On since 2026-12-22 (third session), after the paper's protocol (10 x 30 reported
 # episodes, the same episodes with and without it; README, "The slow pilot's bias, restored"): the slow pilot went from
 # 0.3 to 98.0 % (peg, csa-adaptive), 0.7 to 90.7 % (peg, dagger), 92.7 to 96.7 / 96.0 to 98.0 % (lander), and no other
-# (task, pilot, variant) cell moved beyond noise; the charger is not measured with it. `restore_max=1` is the rule without it.
+# (task, pilot, variant) cell moved beyond noise; charger slow 0 to 28.7 % (csa-adaptive; dagger still 0), its other
+# pilots unmeasured. `restore_max=1` is the rule without it.
 RESTORE_COS = 0.9
 RESTORE_MAX = 5.0
 
