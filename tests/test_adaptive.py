@@ -141,7 +141,8 @@ def test_a_given_intent_is_the_intent_the_call_would_compute(ckpts, scripted):
         torch.testing.assert_close(dagger.act_given_intent(s[:5], a[:5], alpha, intent[:5]), dagger._act(s[:5], a[:5], alpha), atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("rule, intents", [(AdaptiveRule(restore_max=1.0), 1), (AdaptiveRule(), 2)])
+@pytest.mark.parametrize("rule, intents", [(AdaptiveRule(restore_max=1.0), 1), (AdaptiveRule(), 2), (AdaptiveRule(probe_intent=False), 1),
+                                           (AdaptiveRule(restore_max=1.0, probe_intent=False), 1)])
 def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, monkeypatch, rule, intents):
     """Once for the probe and the chosen level's call; once more, for the restored action, when the rule restores."""
     inner = csa[True].with_dagger(True)
@@ -172,6 +173,8 @@ def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, mo
     ({"restore_max": 0.5}, "restore_max must be a finite number >= 1"),
     ({"restore_max": float("inf")}, "restore_max must be a finite number >= 1"),
     ({"restore_cos": 0.0}, "restore_cos must be a number in"),
+    ({"probe_intent": 0.5}, "probe_intent must be 0 or 1"),
+    ({"probe_intent": "no"}, "probe_intent must be 0 or 1"),
 ])
 def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -438,3 +441,23 @@ def test_the_runtime_restores_as_the_torch_rule_does(csa):
     off = AdaptiveTable.from_metadata(json.loads(json.dumps(AdaptiveCSACopilot(csa[False], AdaptiveRule(restore_max=1.0)).table())),
                                       copilot.action_dim)
     assert table.restores and not off.restores
+
+
+@pytest.mark.parametrize("restore_max", [1.0, 5.0])
+def test_without_the_probes_intent_the_dagger_variant_picks_csa_adaptives_alpha(csa, restore_max):
+    """probe_intent off: the plain student's probe, so both variants choose alike; CSA-dagger then denoises at that alpha."""
+    rule = AdaptiveRule(restore_max=restore_max, probe_intent=False)
+    plain, dagger = AdaptiveCSACopilot(csa[False], rule), AdaptiveCSACopilot(csa[True], rule)
+    s, a = batch(48, seed=7, scale=0.5)
+    plain.act(s, a, 1.0)
+    out = dagger.act(s, a, 1.0)
+    mine, theirs = dagger.last_choice, plain.last_choice
+    assert torch.equal(mine.alpha, theirs.alpha) and torch.equal(mine.probe, theirs.probe) and len(torch.unique(mine.alpha)) > 1
+    assert (mine.restored is None) == (restore_max == 1.0) and (mine.restored is None or torch.equal(mine.restored, theirs.restored))
+    denoised = a if mine.restored is None else mine.restored.numpy()
+    for i, alpha in enumerate(mine.alpha.tolist()):  # CSA-dagger on the (restored) action, under that action's own intent
+        np.testing.assert_allclose(out[i], csa[True].act(s[i], denoised[i], alpha), atol=1e-6, err_msg=f"row {i}")
+    with_intent = AdaptiveCSACopilot(csa[True], AdaptiveRule(restore_max=restore_max))
+    with_intent.act(s, a, 1.0)
+    assert not torch.equal(with_intent.last_choice.probe, mine.probe)  # the method's rule: the probe reads a_u's intent
+    assert AdaptiveRule.from_settings(AdaptiveRule.parse_overrides("probe_intent=0")).probe_intent is False

@@ -333,6 +333,7 @@ def test_adaptive_export_carries_its_rule(exported_adaptive):
     (["--adaptive_rule", "gain=1"], "add --adaptive"),
     (["--adaptive", "--adaptive_rule", "gian=1"], r"unknown constant\(s\) \['gian'\]"),
     (["--adaptive", "--adaptive_rule", "alpha_min=2"], r"alpha_min must be a number in \[0, 1\]"),
+    (["--dagger", "--adaptive", "--adaptive_rule", "probe_intent=0"], "cannot run the plain student's probe"),
 ])
 def test_adaptive_export_refuses_what_cannot_work(exported, tmp_path, flags, match):
     out = tmp_path / "x.onnx"

@@ -38,7 +38,8 @@ runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
-when the rule restores, `extra_calls`). Rows whose level is 0 get
+when the rule restores, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
+alpha it picks csa-adaptive's, and the forward model runs once, for the denoised action). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
 """
@@ -99,6 +100,13 @@ ERROR_REFERENCE = 0.0638
 # pilots unmeasured. `restore_max=1` is the rule without it.
 RESTORE_COS = 0.9
 RESTORE_MAX = 5.0
+# CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
+# one csa-adaptive runs, so that both variants choose the same alpha and differ only in the call at the chosen level). The
+# intent of a flawed action is flawed: on the charger's slow pilot (30 traced episodes, report seed 0, the table's
+# student) the dagger probe of a slowed action points away from it (median cosine 0.55, 18 % of steps restored, the
+# gripper flipped on 22 % of steps, 0 % success), where the plain probe is aligned with it (median cosine 0.995, 99 %
+# restored, 0.8 % flipped, 33 % success). Off (1) until measured at the paper's protocol on every task and pilot.
+PROBE_INTENT = True
 
 
 @dataclass(frozen=True)
@@ -115,8 +123,14 @@ class AdaptiveRule:
     # magnitude restoration (`RESTORE_COS`, `restore_magnitude`): the largest lengthening of an aligned action; 1: off
     restore_max: float = RESTORE_MAX
     restore_cos: float = RESTORE_COS
+    # CSA-dagger's probe under a_u's intent (True) or the plain student's probe (False, `PROBE_INTENT`); CSA ignores it
+    probe_intent: bool = PROBE_INTENT
 
     def __post_init__(self) -> None:
+        if not isinstance(self.probe_intent, bool):  # the command line's probe_intent=0 / =1 arrive as numbers
+            if not (isinstance(self.probe_intent, (int, float)) and self.probe_intent in (0, 1)):
+                raise ValueError(f"AdaptiveRule.probe_intent must be 0 or 1 (false / true), got {self.probe_intent!r}")
+            object.__setattr__(self, "probe_intent", bool(self.probe_intent))
         for name in ("probe_alpha", "alpha_min", "alpha_max"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
@@ -304,6 +318,8 @@ class AdaptiveCSACopilot(Copilot):
         self.name = CSA_DAGGER_ADAPTIVE if csa.dagger else CSA_ADAPTIVE
         self.probe_error = probe_error
         self.effective_gain = effective_gain(self.rule, probe_error, self.name)
+        # the copilot the probe runs: CSA-dagger itself (under a_u's intent), or with probe_intent off its plain student
+        self._probe_csa = csa if not csa.dagger or self.rule.probe_intent else csa.with_dagger(False)
         self.last_choice: AlphaChoice | None = None
         self._thresholds, self._levels = (t.to(self.device) for t in alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho,
                                                                                     self.effective_gain))
@@ -325,9 +341,10 @@ class AdaptiveCSACopilot(Copilot):
         if rule.is_constant:
             alpha = torch.full((user_action.shape[0],), min(rule.alpha_min, cap), dtype=torch.float64, device=user_action.device)
             return AlphaChoice(alpha, None, None)
+        probe_csa = self._probe_csa
         if intent is None:
-            intent = self.csa.intent(state, user_action)
-        probe = self.csa.act_given_intent(state, user_action, rule.probe_alpha, intent)
+            intent = probe_csa.intent(state, user_action)
+        probe = probe_csa.act_given_intent(state, user_action, rule.probe_alpha, intent if probe_csa.dagger else None)
         restored = None
         if rule.restore_max > 1.0:  # a timid action lengthened first, its remaining displacement read as noise
             n = self.csa.normalizer
@@ -338,12 +355,14 @@ class AdaptiveCSACopilot(Copilot):
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
         # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call
-        intent = None if self.rule.is_constant else self.csa.intent(state, user_action)
+        probe_intent = self._probe_csa.dagger and not self.rule.is_constant
+        intent = self.csa.intent(state, user_action) if probe_intent else None
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
         if choice.restored is not None:  # CSA denoises the restored action; the probe (of a_u) is not its output, and
             user_action, probe = choice.restored, None  # CSA-dagger reads the restored action's intent (as the export's graph)
-            intent = None if intent is None else self.csa.intent(state, user_action)
+        if self.csa.dagger and not self.rule.is_constant and (choice.restored is not None or not probe_intent):
+            intent, probe = self.csa.intent(state, user_action), None  # the denoised action's own intent; a plain probe is not its output
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
             return self._at(state, user_action, levels[0], probe, intent)
@@ -383,11 +402,12 @@ class AdaptiveCSACopilot(Copilot):
 
     def extra_calls(self, alpha: float) -> int:
         """CSA-dagger's forward model: once per act, shared by the probe and the chosen level's call, and once more for
-        the restored action's intent when the rule restores (`restore_max` > 1)."""
+        the restored action's intent when the rule restores (`restore_max` > 1); with `probe_intent` off, once (the
+        denoised action's intent: the probe is the plain student's)."""
         if not (self.csa.dagger and self.nfe(alpha) > 0):
             return 0
-        return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 else 1
+        return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1
 
 
 __all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "probe_error_at", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
-           "noise_level", "restore_magnitude", "rule_alpha", "sigma_to_alpha", "RESTORE_COS", "RESTORE_MAX"]
+           "noise_level", "restore_magnitude", "rule_alpha", "sigma_to_alpha", "RESTORE_COS", "RESTORE_MAX", "PROBE_INTENT"]

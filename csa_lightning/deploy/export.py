@@ -261,6 +261,9 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
         raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
     if alpha is not None and rule is not None:
         raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
+    if rule is not None and copilot.dagger and not rule.probe_intent:
+        raise ValueError("the exported CSA-dagger graph computes its intent inside, so it cannot run the plain student's probe of "
+                         "adaptive_rule probe_intent=0: export the method's rule (probe_intent=1), or run that rule in torch")
     model = to_onnx(copilot, opset, alpha)
     check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha)
     adaptive = AdaptiveCSACopilot(copilot, rule, probe_error) if rule is not None else None
