@@ -280,23 +280,26 @@ def exported_adaptive(exported):
     ckpts, _ = exported
     root = Path(ckpts["student"]).parent
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
-             "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx")}
+             "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx"), "plain_probe": str(root / "plain_probe.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "restore_max=1", "--out", paths["no_restore"]])
+    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_intent=0", "--out", paths["plain_probe"]])
     return ckpts, paths
 
 
 @pytest.mark.parametrize("name, path, rule", [("csa-adaptive", "csa-adaptive", None), ("csa-dagger-adaptive", "csa-dagger-adaptive", None),
-                                              ("csa-dagger-adaptive", "no_restore", {"restore_max": 1.0})])
+                                              ("csa-dagger-adaptive", "no_restore", {"restore_max": 1.0}),
+                                              ("csa-dagger-adaptive", "plain_probe", {"probe_intent": False})])
 def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name, path, rule):
     from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
 
     ckpts, paths = exported_adaptive
     runtime = OnnxCopilot(paths[path])
     assert runtime.name == name and runtime.nfe(0.5) == 2 and runtime.nfe(0.0) == 0
-    assert runtime.adaptive.restores == (rule is None)  # the method's rule restores; restore_max=1 does not
+    assert runtime.adaptive.restores == (rule != {"restore_max": 1.0})  # the method's rule restores; restore_max=1 does not
+    assert runtime.gated == (path == "plain_probe")  # the plain probe: one graph with an intent_gate input
     dagger = name == "csa-dagger-adaptive"
     state, action = sample_inputs(torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES, seed=5)
     for scripted in (True, False):
@@ -333,7 +336,6 @@ def test_adaptive_export_carries_its_rule(exported_adaptive):
     (["--adaptive_rule", "gain=1"], "add --adaptive"),
     (["--adaptive", "--adaptive_rule", "gian=1"], r"unknown constant\(s\) \['gian'\]"),
     (["--adaptive", "--adaptive_rule", "alpha_min=2"], r"alpha_min must be a number in \[0, 1\]"),
-    (["--dagger", "--adaptive", "--adaptive_rule", "probe_intent=0"], "cannot run the plain student's probe"),
 ])
 def test_adaptive_export_refuses_what_cannot_work(exported, tmp_path, flags, match):
     out = tmp_path / "x.onnx"
@@ -353,6 +355,33 @@ def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path):
     onnx.save(model, path)
     with pytest.raises(ValueError, match="inconsistent csa.adaptive table.*export --adaptive"):
         OnnxCopilot(path)
+
+
+def test_a_plain_probe_rule_without_its_gate_input_is_refused(exported_adaptive, tmp_path):
+    """A dagger graph that computes its intent inside cannot run the plain probe: the runtime says to re-export."""
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(exported_adaptive[1]["csa-dagger-adaptive"])
+    for prop in model.metadata_props:
+        if prop.key == "csa.adaptive":
+            table = json.loads(prop.value)
+            prop.value = json.dumps({**table, "rule": {**table["rule"], "probe_intent": False}})
+    path = tmp_path / "ungated.onnx"
+    onnx.save(model, path)
+    with pytest.raises(ValueError, match="plain-probe adaptive rule but no intent_gate input.*re-export"):
+        OnnxCopilot(path)
+
+
+def test_the_gated_step_is_csa_dagger_at_gate_one_and_the_plain_student_at_zero(exported):
+    import torch
+
+    dagger = torch_copilot(exported[0], "csa-dagger")
+    folded, plain = dagger.folded(), dagger.with_dagger(False).folded()
+    state, action = (torch.from_numpy(x) for x in sample_inputs(dagger.normalizer.stats(), 64, seed=9))
+    constants, plain_constants = dagger.step_constants(0.4), dagger.with_dagger(False).step_constants(0.4)
+    with torch.no_grad():
+        assert torch.equal(folded.step_gated(state, action, torch.ones(1), *constants), folded.step(state, action, *constants))
+        torch.testing.assert_close(folded.step_gated(state, action, torch.zeros(1), *constants), plain.step(state, action, *plain_constants),
+                                   atol=1e-6, rtol=0)
 
 
 def test_adaptive_exports_carry_their_own_format_and_constant_rules_skip_the_probe(exported_adaptive, tmp_path):

@@ -294,6 +294,7 @@ class FoldedCSA(nn.Module):
             if self.dagger:
                 cond_bias = cond_bias + net.intent_embed.bias.double()
                 self.register_buffer("w_intent_t", net.intent_embed.weight.T.float().contiguous())
+                self.register_buffer("intent_bias", net.intent_embed.bias.float().clone())  # `step_gated`'s plain student
                 self.forward_net = _fold_forward(forward_model, std)
             # weights stored transposed ([in, out]): every dense layer is one addmm(bias, x, w_t)
             self.register_buffer("w_state_t", (w_s / std).T.float().contiguous())
@@ -348,6 +349,15 @@ class FoldedCSA(nn.Module):
             h = h + block(h + cond)
         action = torch.addcmul(torch.addmm(b_out, self.out_features(h), w_out_t), c_skip, user_action)
         return torch.clamp(action, self.action_low, self.action_high)  # NaN stays NaN: `act` raises on it
+
+    def step_gated(self, state: Tensor, user_action: Tensor, intent_gate: Tensor, w_action_t: Tensor, b_action: Tensor, cond_bias: Tensor,
+                   w_out_t: Tensor, b_out: Tensor, c_skip: Tensor) -> Tensor:
+        """CSA-dagger's `step` with the intent's whole term (its embedding and bias) times `intent_gate` [1]: 1 is `step` bit
+        for bit, 0 the plain student (to float32 rounding of the folded bias). One exported graph then serves
+        csa-dagger-adaptive's plain probe (`AdaptiveRule.probe_intent` off) and its CSA-dagger call."""
+        cond_bias = cond_bias - (1.0 - intent_gate) * self.intent_bias
+        intent = self.intent(state, user_action) * intent_gate
+        return self.step_given(state, user_action, intent, w_action_t, b_action, cond_bias, w_out_t, b_out, c_skip)
 
     def intent(self, state: Tensor, user_action: Tensor) -> Tensor:
         """d = direction(s, Phi(s, a)) of `Normalizer.direction`: the predicted change in standardised units, as a unit vector."""

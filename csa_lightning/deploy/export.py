@@ -22,7 +22,9 @@ bench/latency.py); the runtime then refuses any other alpha but 0.
 its constants as `evaluate` does) exports the same sigma-input graph plus the rule's table
 (`csa.adaptive`: `AdaptiveCSACopilot.table`, the probe level, sigma_hat's bucket thresholds and levels,
 the action scale), which `OnnxCopilot` applies in numpy (`csa_lightning.runtime.adaptive`): the probe call,
-then one call per chosen level, the `alpha` of `act` being the cap, as in torch.
+then one call per chosen level, the `alpha` of `act` being the cap, as in torch. For csa-dagger-adaptive with the
+plain probe (`--adaptive_rule probe_intent=0`) the graph has a fourth input, intent_gate [1] (`FoldedCSA.step_gated`:
+1 CSA-dagger, 0 the plain student), so that one graph serves both calls; it computes the forward model in both.
 
 Metadata (ONNX metadata_props, keys `csa.*`, JSON values): format, copilot name, state / action dims,
 action bounds (null: unbounded), the normaliser statistics (the data's range), the sigma schedule,
@@ -55,7 +57,7 @@ from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, re
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
-from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, METADATA_PREFIX
+from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, INTENT_GATE, METADATA_PREFIX
 from csa_lightning.versions import library_versions
 
 FORMATS = ("onnx",)
@@ -129,17 +131,33 @@ class FixedAlpha(torch.nn.Module):
         return self.folded.step(state, user_action, *(getattr(self, f"constant_{i}") for i in range(self.count)))
 
 
-def to_onnx(copilot: CSACopilot, opset: int | None = None, alpha: float | None = None) -> Any:
-    """`FoldedCSA.forward` (sigma an input) or, with `alpha`, `FixedAlpha` as an onnx.ModelProto with a
-    dynamic batch dimension."""
+class Gated(torch.nn.Module):
+    """`FoldedCSA.step_gated` with its sigma's constants: (state, user_action, sigma, intent_gate) -> action (CSA-dagger)."""
+
+    def __init__(self, copilot: CSACopilot) -> None:
+        super().__init__()
+        if not copilot.dagger:
+            raise ValueError("only a CSA-dagger graph has an intent to gate")
+        self.folded = copilot.folded()
+
+    def forward(self, state: torch.Tensor, user_action: torch.Tensor, sigma: torch.Tensor, intent_gate: torch.Tensor) -> torch.Tensor:
+        return self.folded.step_gated(state, user_action, intent_gate, *self.folded.constants(sigma))
+
+
+def to_onnx(copilot: CSACopilot, opset: int | None = None, alpha: float | None = None, gated: bool = False) -> Any:
+    """`FoldedCSA.forward` (sigma an input), with `gated` `Gated` (CSA-dagger's, intent_gate an input too) or, with
+    `alpha`, `FixedAlpha` as an onnx.ModelProto with a dynamic batch dimension."""
     state = torch.zeros(EXPORT_BATCH, copilot.state_dim)
     action = torch.zeros(EXPORT_BATCH, copilot.action_dim)
     batch = torch.export.Dim("batch")
-    if alpha is None:
-        module, args, names = copilot.folded(), (state, action, torch.full((1,), copilot.sigma(0.5))), INPUT_NAMES
+    sigma = torch.full((1,), copilot.sigma(0.5))
+    if gated:
+        module, args, names = Gated(copilot).eval(), (state, action, sigma, torch.ones(1)), (*INPUT_NAMES, INTENT_GATE)
+    elif alpha is None:
+        module, args, names = copilot.folded(), (state, action, sigma), INPUT_NAMES
     else:
         module, args, names = FixedAlpha(copilot, alpha).eval(), (state, action), INPUT_NAMES[:2]
-    dynamic = {"state": {0: batch}, "user_action": {0: batch}, "sigma": None}
+    dynamic = {"state": {0: batch}, "user_action": {0: batch}, "sigma": None, INTENT_GATE: None}
     exporter_log = logging.getLogger("torch.onnx")
     level = exporter_log.level
     exporter_log.setLevel(logging.ERROR)  # notes on optional ops (torchvision) are not the user's concern
@@ -165,19 +183,23 @@ def _check_session(model_bytes: bytes) -> Any:
 
 
 def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Sequence[float]], atol: float,
-                 alpha: float | None = None, samples: int = CHECK_SAMPLES) -> dict[str, Any]:
+                 alpha: float | None = None, samples: int = CHECK_SAMPLES, gated: bool = False) -> dict[str, Any]:
     """max |onnx - torch eager| per alpha (CHECK_ALPHAS, or the one fixed `alpha`) on `samples` inputs from
-    the data's range; ValueError above `atol`."""
+    the data's range (a `gated` graph: at intent_gate 1 against CSA-dagger, at 0 against its plain student, keys
+    "<alpha> plain"); ValueError above `atol`."""
     session = _check_session(model_bytes)
     state, action = sample_inputs(stats, samples, seed=12)
     errors = {}
     for a in CHECK_ALPHAS if alpha is None else (alpha,):
-        reference = copilot.act(state, action, a)
-        feeds = {"state": state, "user_action": action}
-        if alpha is None:
-            feeds["sigma"] = np.array([copilot.sigma(a)], np.float32)
-        out = session.run(list(OUTPUT_NAMES), feeds)[0]
-        errors[f"{a:.6g}"] = float(np.abs(out - reference).max())
+        for gate, reference_copilot in ((1.0, copilot), (0.0, copilot.with_dagger(False))) if gated else ((None, copilot),):
+            reference = reference_copilot.act(state, action, a)
+            feeds = {"state": state, "user_action": action}
+            if alpha is None:
+                feeds["sigma"] = np.array([copilot.sigma(a)], np.float32)
+            if gate is not None:
+                feeds[INTENT_GATE] = np.array([gate], np.float32)
+            out = session.run(list(OUTPUT_NAMES), feeds)[0]
+            errors[f"{a:.6g}" + (" plain" if gate == 0.0 else "")] = float(np.abs(out - reference).max())
     worst = max(errors.values())
     if not worst <= atol:
         raise ValueError(f"the exported graph differs from the torch copilot by {worst:.3g} > atol {atol:g} (per alpha: {errors}); not written")
@@ -185,15 +207,19 @@ def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Se
     return {"max_abs_error": worst, "per_alpha": errors, "samples": samples, "atol": atol, "reference": reference}
 
 
-def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float, samples: int = CHECK_SAMPLES) -> dict[str, Any]:
+def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float, samples: int = CHECK_SAMPLES,
+                   gated: bool = False) -> dict[str, Any]:
     """The runtime's adaptive rule over the exported graph against the torch adaptive copilot (eager), per cap
     (ADAPTIVE_CHECK_CAPS) on `samples` inputs from the data's range: the rows' chosen alphas must agree (but for
     at most MAX_LEVEL_DISAGREEMENT of rows at a bucket's edge) and, where they do, the actions to `atol`."""
     session = _check_session(model_bytes)
     csa = adaptive.csa
 
-    def call(state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
-        return session.run(list(OUTPUT_NAMES), {"state": state, "user_action": user_action, "sigma": np.array([csa.sigma(alpha)], np.float32)})[0]
+    def call(state: np.ndarray, user_action: np.ndarray, alpha: float, gate: float = 1.0) -> np.ndarray:
+        feeds = {"state": state, "user_action": user_action, "sigma": np.array([csa.sigma(alpha)], np.float32)}
+        return session.run(list(OUTPUT_NAMES), {**feeds, INTENT_GATE: np.array([gate], np.float32)} if gated else feeds)[0]
+
+    probe_call = (lambda s, a, alpha: call(s, a, alpha, 0.0)) if gated else None
 
     table = AdaptiveTable.from_metadata(json.loads(_json(adaptive.table())), adaptive.action_dim)  # as the file will hold it
     state, action = sample_inputs(csa.normalizer.stats(), samples, seed=13)
@@ -201,7 +227,7 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
     for cap in ADAPTIVE_CHECK_CAPS:
         reference = adaptive.act(state, action, cap)
         expected = adaptive.last_choice.alpha.numpy()
-        out, chosen = adaptive_act(call, table, state, action, cap)
+        out, chosen = adaptive_act(call, table, state, action, cap, probe_call)
         same = chosen == expected
         disagree[f"{cap:g}"] = int((~same).sum())
         errors[f"{cap:g}"] = float(np.abs(out[same] - reference[same]).max()) if same.any() else 0.0
@@ -214,7 +240,7 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
 
 
 def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], checkpoint: Mapping[str, Any] | None = None,
-                    checkpoint_path: str | None = None, alpha: float | None = None) -> dict[str, Any]:
+                    checkpoint_path: str | None = None, alpha: float | None = None, gated: bool = False) -> dict[str, Any]:
     """What goes into metadata_props (keys get the `csa.` prefix, values are JSON); the checkpoint
     fields are null for a copilot built in memory (bench/latency.py)."""
     n = copilot.normalizer
@@ -238,6 +264,8 @@ def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], c
             "state": "float32 [batch, state_dim], raw units", "user_action": "float32 [batch, action_dim], raw units",
             **({"sigma": "float32 [1]: alpha_to_sigma(alpha); alpha = 0 is the identity and must not reach the graph "
                          "(the runtime returns user_action)"} if alpha is None else {}),
+            **({INTENT_GATE: "float32 [1]: 1 CSA-dagger, 0 the plain student (the adaptive rule's probe, probe_intent off)"}
+               if gated else {}),
         },
         "outputs": {"action": "float32 [batch, action_dim], clipped to [action_low, action_high]"},
         "config_sha256": config_sha256(checkpoint) if checkpoint is not None else None,
@@ -261,23 +289,21 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
         raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
     if alpha is not None and rule is not None:
         raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
-    if rule is not None and copilot.dagger and not rule.probe_intent:
-        raise ValueError("the exported CSA-dagger graph computes its intent inside, so it cannot run the plain student's probe of "
-                         "adaptive_rule probe_intent=0: export the method's rule (probe_intent=1), or run that rule in torch")
-    model = to_onnx(copilot, opset, alpha)
-    check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha)
+    gated = rule is not None and copilot.dagger and not rule.probe_intent  # one graph, the plain probe and CSA-dagger
+    model = to_onnx(copilot, opset, alpha, gated)
+    check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha, gated=gated)
     adaptive = AdaptiveCSACopilot(copilot, rule, probe_error) if rule is not None else None
     if adaptive is not None:
-        check = {**check, "adaptive": check_adaptive(model.SerializeToString(), adaptive, atol)}
+        check = {**check, "adaptive": check_adaptive(model.SerializeToString(), adaptive, atol, gated=gated)}
     version = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), opset)
-    meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha)
+    meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha, gated)
     if adaptive is not None:
         meta.update(format=ADAPTIVE_FORMAT, copilot=adaptive.name, adaptive=adaptive.table())
     del model.metadata_props[:]
     for key, value in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = METADATA_PREFIX + key, _json(value)
-    inputs = "state, user_action, sigma" if alpha is None else f"state, user_action; alpha = {alpha:g}"
+    inputs = f"state, user_action, sigma{', ' + INTENT_GATE if gated else ''}" if alpha is None else f"state, user_action; alpha = {alpha:g}"
     model.doc_string = f"csa_lightning {meta['copilot']} copilot: ({inputs}) -> action; see metadata csa.*"
     onnx.checker.check_model(model)
     atomic_write_bytes(out, model.SerializeToString())

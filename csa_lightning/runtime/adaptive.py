@@ -42,6 +42,12 @@ class AdaptiveTable:
         return float(self.rule.get("restore_max", 1.0)) > 1.0
 
     @property
+    def plain_probe(self) -> bool:
+        """Whether a CSA-dagger graph probes as the plain student (`AdaptiveRule.probe_intent` off; exports before it have
+        no such constant and probe under a_u's intent)."""
+        return not bool(self.rule.get("probe_intent", True))
+
+    @property
     def constant(self) -> bool:
         """The rule's constant form (alpha_min == alpha_max): no probe, every row at min(that alpha, cap)."""
         return self.rule.get("alpha_min") == self.rule.get("alpha_max")
@@ -84,18 +90,22 @@ class AdaptiveTable:
         return np.minimum(alpha, cap) if cap < 1.0 else alpha
 
 
-def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_action: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
+def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_action: np.ndarray, cap: float,
+                 probe_call: GraphCall | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(action [B, A], alpha [B]) for validated float32 inputs: the probe call (none for a constant rule), then one
-    call per distinct level; the result never shares memory with `user_action` (level 0 returns a copy)."""
+    call per distinct level; the result never shares memory with `user_action` (level 0 returns a copy).
+    `probe_call`: the graph the probe runs when it is not `call` (CSA-dagger's plain probe, `AdaptiveTable.plain_probe`)."""
     if table.constant:
         probe, alpha = None, np.full(user_action.shape[0], min(float(table.levels[0]), cap))
     else:
-        probe = call(state, user_action, table.probe_alpha)
+        probe = (call if probe_call is None else probe_call)(state, user_action, table.probe_alpha)
         if table.restores:  # CSA denoises the restored action; the probe (of a_u) is not its output
             user_action = table.restore(user_action, probe)
             alpha, probe = table.choose(user_action, probe, cap), None
         else:
             alpha = table.choose(user_action, probe, cap)
+        if probe_call is not None:  # another graph's output: never a level's
+            probe = None
 
     def at(level: float, rows: np.ndarray | slice) -> np.ndarray:
         if level == 0.0:

@@ -28,6 +28,7 @@ FORMAT = 1  # csa.format written by csa_lightning.deploy.export for a fixed-alph
 # an adaptive export: a runtime that knew only format 1 would run its graph as plain CSA at the cap, so it must refuse it
 ADAPTIVE_FORMAT = 2
 READABLE_FORMATS = (FORMAT, ADAPTIVE_FORMAT)
+INTENT_GATE = "intent_gate"  # the 4th input of a plain-probe csa-dagger-adaptive graph (`FoldedCSA.step_gated`)
 DEFAULT_THREADS = 1  # batch-1 control: a thread pool costs more than it saves on a 256-wide MLP (bench/latency.py)
 
 
@@ -95,6 +96,11 @@ class OnnxCopilot:
         self.adaptive: AdaptiveTable | None = None if m.get("adaptive") is None else AdaptiveTable.from_metadata(
             m["adaptive"], self.action_dim, repr(self.path))
         self.last_alpha: np.ndarray | None = None
+        # csa-dagger-adaptive with the plain probe (`AdaptiveRule.probe_intent` off): its graph takes intent_gate [1] (1: CSA-dagger,
+        # 0: the plain student, `FoldedCSA.step_gated`)
+        self.gated = self.adaptive is not None and self.dagger and self.adaptive.plain_probe
+        if self.gated and INTENT_GATE not in {i.name for i in self.session.get_inputs()}:
+            raise ValueError(f"{self.path!r} has a plain-probe adaptive rule but no {INTENT_GATE} input: re-export it with `export --adaptive`")
         self._lock = threading.Lock()
         self._binding = self._bind_batch_one() if io_binding else None
 
@@ -103,10 +109,12 @@ class OnnxCopilot:
         self._state_buf = np.zeros((1, self.state_dim), np.float32)
         self._action_buf = np.zeros((1, self.action_dim), np.float32)
         self._sigma_buf = np.ones(1, np.float32)
+        self._gate_buf = np.ones(1, np.float32)
         self._out_buf = np.zeros((1, self.action_dim), np.float32)
         binding = self.session.io_binding()
         inputs = [("state", self._state_buf), ("user_action", self._action_buf), ("sigma", self._sigma_buf)]
-        for name, buf in inputs[: 2 if self.fixed_alpha is not None else 3]:
+        inputs += [(INTENT_GATE, self._gate_buf)] if self.gated else []
+        for name, buf in inputs[: 2 if self.fixed_alpha is not None else len(inputs)]:
             binding.bind_cpu_input(name, buf)
         binding.bind_output("action", "cpu", 0, np.float32, list(self._out_buf.shape), self._out_buf.ctypes.data)
         return binding
@@ -123,11 +131,13 @@ class OnnxCopilot:
         or for an adaptive export the probe and a call per chosen level."""
         if self.adaptive is None:
             return self.call(state, user_action, alpha)
-        out, self.last_alpha = adaptive_act(self.call, self.adaptive, state, user_action, alpha)
+        probe = (lambda s, a, level: self.call(s, a, level, intent_gate=0.0)) if self.gated else None
+        out, self.last_alpha = adaptive_act(self.call, self.adaptive, state, user_action, alpha, probe)
         return out
 
-    def call(self, state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
-        """One graph call at `alpha` (> 0) on validated float32 [B, S], [B, A]."""
+    def call(self, state: np.ndarray, user_action: np.ndarray, alpha: float, intent_gate: float = 1.0) -> np.ndarray:
+        """One graph call at `alpha` (> 0) on validated float32 [B, S], [B, A]; `intent_gate` 0 runs a gated graph's
+        plain student (`gated`)."""
         fixed = self.fixed_alpha is not None
         if fixed and not math.isclose(alpha, self.fixed_alpha, rel_tol=1e-6):
             raise ValueError(
@@ -140,11 +150,14 @@ class OnnxCopilot:
                 self._state_buf[...] = state
                 self._action_buf[...] = user_action
                 self._sigma_buf[0] = sigma
+                self._gate_buf[0] = intent_gate
                 self.session.run_with_iobinding(self._binding)
                 return self._out_buf.copy()
         feeds = {"state": state, "user_action": user_action}
         if not fixed:
             feeds["sigma"] = np.array([sigma], np.float32)
+        if self.gated:
+            feeds[INTENT_GATE] = np.array([intent_gate], np.float32)
         return self.session.run(("action",), feeds)[0]
 
     def nfe(self, alpha: float) -> int:
