@@ -344,29 +344,28 @@ def test_adaptive_export_refuses_what_cannot_work(exported, tmp_path, flags, mat
     assert not out.exists()
 
 
-def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path):
+def with_adaptive_table(source: str, out: Path, edit) -> Path:
+    """A copy of an adaptive export at `out` whose csa.adaptive table is `edit(table)`."""
     onnx = pytest.importorskip("onnx")
-    model = onnx.load(exported_adaptive[1]["csa-adaptive"])
+    model = onnx.load(source)
     for prop in model.metadata_props:
         if prop.key == "csa.adaptive":
-            table = json.loads(prop.value)
-            prop.value = json.dumps({**table, "levels": table["levels"][:-1]})
-    path = tmp_path / "damaged.onnx"
-    onnx.save(model, path)
+            prop.value = json.dumps(edit(json.loads(prop.value)))
+    onnx.save(model, out)
+    return out
+
+
+def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path):
+    path = with_adaptive_table(exported_adaptive[1]["csa-adaptive"], tmp_path / "damaged.onnx",
+                               lambda table: {**table, "levels": table["levels"][:-1]})
     with pytest.raises(ValueError, match="inconsistent csa.adaptive table.*export --adaptive"):
         OnnxCopilot(path)
 
 
 def test_a_plain_probe_rule_without_its_gate_input_is_refused(exported_adaptive, tmp_path):
     """A dagger graph that computes its intent inside cannot run the plain probe: the runtime says to re-export."""
-    onnx = pytest.importorskip("onnx")
-    model = onnx.load(exported_adaptive[1]["csa-dagger-adaptive"])
-    for prop in model.metadata_props:
-        if prop.key == "csa.adaptive":
-            table = json.loads(prop.value)
-            prop.value = json.dumps({**table, "rule": {**table["rule"], "probe_intent": False}})
-    path = tmp_path / "ungated.onnx"
-    onnx.save(model, path)
+    path = with_adaptive_table(exported_adaptive[1]["csa-dagger-adaptive"], tmp_path / "ungated.onnx",
+                               lambda table: {**table, "rule": {**table["rule"], "probe_intent": False}})
     with pytest.raises(ValueError, match="plain-probe adaptive rule but no intent_gate input.*re-export"):
         OnnxCopilot(path)
 
