@@ -131,10 +131,11 @@ def build_copilots(args, onnx_dir: str) -> tuple[dict[str, dict[str, tuple[Any, 
         out[name] = impls
         if not args.no_adaptive:  # its rule alone (cap 1, copilots.OWN_ALPHAS): the probe and the chosen level's call
             # the method's rule; random weights record no probe error, so there it runs unscaled (the same calls per act)
-            rule, cap = AdaptiveRule(), max(OWN_ALPHAS[CSA_ADAPTIVE])
+            overrides = AdaptiveRule.parse_overrides(args.adaptive_rule) or {}
+            rule, cap = AdaptiveRule.from_settings(overrides), max(OWN_ALPHAS[CSA_ADAPTIVE])
             error = recorded_probe_error(args.student, rule.probe_alpha) if args.student else None
             if error is None:
-                rule = AdaptiveRule(error_reference=0.0)
+                rule = AdaptiveRule.from_settings({**overrides, "error_reference": 0.0})
             adaptive = {impl: (AdaptiveCSACopilot(c, rule, error), cap) for impl, (c, _) in impls.items() if impl in ("eager", "torchscript")}
             if "onnxruntime" in impls:
                 path = os.path.join(onnx_dir, f"{name}-adaptive.onnx")
@@ -278,6 +279,8 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX Runtime rows")
     p.add_argument("--no-adaptive", action="store_true", help="skip the adaptive copilots (csa-adaptive, csa-dagger-adaptive)")
+    p.add_argument("--adaptive_rule", default=None, metavar="NAME=V,...", help="overrides of the adaptive copilots' rule, as evaluate's "
+                   "(e.g. probe_intent=0)")
     p.add_argument("--no-diagnostics", action="store_true")
     p.add_argument("--out", help="also write the JSON here")
     args = p.parse_args()
@@ -316,6 +319,8 @@ def run(copilots, source, args, device, sync) -> dict[str, Any]:
             entry["k_of_K"] = f"{first.nfe(alpha)} of {first.num_steps}"
         if isinstance(first, TeacherCopilot):
             entry["heun_sigmas"] = [round(s, 4) for s in first.sigmas(alpha)]
+        if isinstance(first, AdaptiveCSACopilot):
+            entry["rule"] = first.rule.to_dict()
         out["copilots"][name] = entry
     cells = [(name, impl, batch, copilot, alpha) for name, impls in copilots.items() for impl, (copilot, alpha) in impls.items()
              for batch in args.batch_sizes]
