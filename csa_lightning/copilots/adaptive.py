@@ -97,7 +97,7 @@ ERROR_REFERENCE = 0.0638
 # episodes, the same episodes with and without it; README, "The slow pilot's bias, restored"): the slow pilot went from
 # 0.3 to 98.0 % (peg, csa-adaptive), 0.7 to 90.7 % (peg, dagger), 92.7 to 96.7 / 96.0 to 98.0 % (lander), and no other
 # (task, pilot, variant) cell moved beyond noise; charger slow 0 to 28.7 % (csa-adaptive; dagger still 0), its other
-# pilots unmeasured. `restore_max=1` is the rule without it.
+# pilots within 2.4 points of the rule without it (another run, unpaired). `restore_max=1` is the rule without it.
 RESTORE_COS = 0.9
 RESTORE_MAX = 5.0
 # CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
@@ -105,7 +105,10 @@ RESTORE_MAX = 5.0
 # intent of a flawed action is flawed: on the charger's slow pilot (30 traced episodes, report seed 0, the table's
 # student) the dagger probe of a slowed action points away from it (median cosine 0.55, 18 % of steps restored, the
 # gripper flipped on 22 % of steps, 0 % success), where the plain probe is aligned with it (median cosine 0.995, 99 %
-# restored, 0.8 % flipped, 33 % success). Off (1) until measured at the paper's protocol on every task and pilot.
+# restored, 0.8 % flipped, 33 % success). At the paper's protocol (10 x 30 reported episodes, paired on the same episodes
+# as the method's rule; README, "CSA-dagger's probe without the intent"), 0 lifts charger slow from 0 to 21.7 %, peg slow
+# +7.7 and peg noised +3.0 points, and costs lander noisy -3.0 [-5.3, -0.7]; the other 8 cells are within noise. The rule
+# set before those runs (switch only if no cell is significantly worse) keeps 1, the method's; 0 stays to study.
 PROBE_INTENT = True
 
 
