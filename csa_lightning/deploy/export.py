@@ -3,7 +3,7 @@
     python -m csa_lightning export --checkpoint runs/lander/student.ckpt [--dagger] --format onnx --out copilot.onnx
     python -m csa_lightning export --checkpoint runs/lander/student.ckpt --alpha 0.69   # one alpha, faster
 
-The graph is `csa_lightning.copilots.csa.FoldedCSA.forward`: the normaliser, the consistency
+The graph is `csa_lightning.copilots.folded.FoldedCSA.forward`: the normaliser, the consistency
 preconditioning, the student and (CSA-dagger) the forward model, the same algebra as the torch
 path's frozen graph. Inputs: state [B, S] and user_action [B, A] (float32, raw units, any B) and
 sigma [1]; output: action [B, A], clipped to the env's bounds.
