@@ -190,8 +190,9 @@ def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Se
     session = _check_session(model_bytes)
     state, action = sample_inputs(stats, samples, seed=12)
     errors = {}
+    references = ((1.0, copilot), (0.0, copilot.with_dagger(False))) if gated else ((None, copilot),)
     for a in CHECK_ALPHAS if alpha is None else (alpha,):
-        for gate, reference_copilot in ((1.0, copilot), (0.0, copilot.with_dagger(False))) if gated else ((None, copilot),):
+        for gate, reference_copilot in references:
             reference = reference_copilot.act(state, action, a)
             feeds = {"state": state, "user_action": action}
             if alpha is None:

@@ -101,6 +101,7 @@ class OnnxCopilot:
         self.gated = self.adaptive is not None and self.dagger and self.adaptive.plain_probe
         if self.gated and INTENT_GATE not in {i.name for i in self.session.get_inputs()}:
             raise ValueError(f"{self.path!r} has a plain-probe adaptive rule but no {INTENT_GATE} input: re-export it with `export --adaptive`")
+        self._probe_call = (lambda s, a, level: self.call(s, a, level, intent_gate=0.0)) if self.gated else None
         self._lock = threading.Lock()
         self._binding = self._bind_batch_one() if io_binding else None
 
@@ -131,8 +132,7 @@ class OnnxCopilot:
         or for an adaptive export the probe and a call per chosen level."""
         if self.adaptive is None:
             return self.call(state, user_action, alpha)
-        probe = (lambda s, a, level: self.call(s, a, level, intent_gate=0.0)) if self.gated else None
-        out, self.last_alpha = adaptive_act(self.call, self.adaptive, state, user_action, alpha, probe)
+        out, self.last_alpha = adaptive_act(self.call, self.adaptive, state, user_action, alpha, self._probe_call)
         return out
 
     def call(self, state: np.ndarray, user_action: np.ndarray, alpha: float, intent_gate: float = 1.0) -> np.ndarray:
