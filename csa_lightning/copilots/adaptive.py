@@ -100,6 +100,14 @@ ERROR_REFERENCE = 0.0638
 # pilots within 2.4 points of the rule without it (another run, unpaired). `restore_max=1` is the rule without it.
 RESTORE_COS = 0.9
 RESTORE_MAX = 5.0
+# A restored row whose restoration explains its displacement from the probe (`explained_by_restoration`: the restored
+# action at most RESTORE_EXPLAINED times as far from the probe as a_u was) is taken as the timid expert action it looks
+# like and returned as restored, with no second call; the others are denoised as before. 0: off (every restored row
+# denoised at the alpha of its remaining displacement). Why (README, "The restored action, not denoised"): on the
+# charger's slow pilot (30 traced episodes each, csa-adaptive, the table's student) restoration alone succeeds in
+# 100 % of them (report seed 0 and selection seed 0), restoration then denoising at the rule's alpha (0.14-0.21) in
+# 30 % and 10 %. 0.5 was set a priori: the remaining displacement at most half the first (a quarter of its square).
+RESTORE_EXPLAINED = 0.0
 # CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
 # one csa-adaptive runs, so that both variants choose the same alpha and differ only in the call at the chosen level). The
 # intent of a flawed action is flawed: on the charger's slow pilot (30 traced episodes, report seed 0, the table's
@@ -126,6 +134,8 @@ class AdaptiveRule:
     # magnitude restoration (`RESTORE_COS`, `restore_magnitude`): the largest lengthening of an aligned action; 1: off
     restore_max: float = RESTORE_MAX
     restore_cos: float = RESTORE_COS
+    # a restored row returned as restored (no second call) when restoration explains its displacement (`RESTORE_EXPLAINED`)
+    restore_explained: float = RESTORE_EXPLAINED
     # CSA-dagger's probe under a_u's intent (True) or the plain student's probe (False, `PROBE_INTENT`); CSA ignores it
     probe_intent: bool = PROBE_INTENT
 
@@ -150,6 +160,9 @@ class AdaptiveRule:
             raise ValueError(f"AdaptiveRule.restore_max must be a finite number >= 1 (1: off), got {self.restore_max!r}")
         if isinstance(self.restore_cos, bool) or not isinstance(self.restore_cos, (int, float)) or not 0.0 < self.restore_cos <= 1.0:
             raise ValueError(f"AdaptiveRule.restore_cos must be a number in (0, 1], got {self.restore_cos!r}")
+        if isinstance(self.restore_explained, bool) or not isinstance(self.restore_explained, (int, float)) or not (
+                0.0 <= self.restore_explained < 1.0):
+            raise ValueError(f"AdaptiveRule.restore_explained must be a number in [0, 1) (0: off), got {self.restore_explained!r}")
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
@@ -248,6 +261,14 @@ def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) ->
     aligned = (dot >= rule.restore_cos * torch.sqrt(user_sq * (probe * probe).sum(-1))) & (user_sq > 0)
     k = (dot / user_sq.clamp_min(torch.finfo(user_action.dtype).tiny)).clamp(1.0, rule.restore_max)
     return torch.where(aligned, k, torch.ones_like(k))
+
+
+def explained_by_restoration(user_action: Tensor, restored: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
+    """[B] bool: rows that restoration explains, ||restored - a_p|| <= restore_explained * ||a_u - a_p|| (raw units) with
+    restored != a_u: the rows the rule returns as restored (alpha 0) when `restore_explained` is on (> 0)."""
+    before = (user_action - probe).norm(dim=-1)
+    after = (restored - probe).norm(dim=-1)
+    return (after <= rule.restore_explained * before) & (restored != user_action).any(-1)
 
 
 def sigma_to_alpha(sigma: Tensor, sigma_min: float, sigma_max: float, rho: float) -> Tensor:
@@ -354,7 +375,10 @@ class AdaptiveCSACopilot(Copilot):
             restored = torch.maximum(torch.minimum(user_action * restore_magnitude(user_action, probe, rule)[:, None], n.action_max),
                                      n.action_min)
         sigma_hat = (((user_action if restored is None else restored) - probe) * self._scale).norm(dim=-1)  # `noise_level`, normalised
-        return AlphaChoice(level_alpha(sigma_hat, self._thresholds, self._levels, cap), sigma_hat, probe, restored)
+        alpha = level_alpha(sigma_hat, self._thresholds, self._levels, cap)
+        if restored is not None and rule.restore_explained > 0.0:  # a timid action, explained: returned as restored
+            alpha = alpha.masked_fill(explained_by_restoration(user_action, restored, probe, rule), 0.0)
+        return AlphaChoice(alpha, sigma_hat, probe, restored)
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
         # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call
@@ -413,4 +437,5 @@ class AdaptiveCSACopilot(Copilot):
 
 
 __all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "probe_error_at", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
-           "noise_level", "restore_magnitude", "rule_alpha", "sigma_to_alpha", "RESTORE_COS", "RESTORE_MAX", "PROBE_INTENT"]
+           "noise_level", "restore_magnitude", "rule_alpha", "sigma_to_alpha", "RESTORE_COS", "RESTORE_MAX", "PROBE_INTENT",
+           "RESTORE_EXPLAINED", "explained_by_restoration"]

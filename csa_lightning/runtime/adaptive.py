@@ -82,12 +82,18 @@ class AdaptiveTable:
         k = np.where(aligned, k, np.float32(1.0))
         return np.maximum(np.minimum(user_action * k[:, None], self.action_max), self.action_min)
 
-    def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float) -> np.ndarray:
+    def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float, original: np.ndarray | None = None) -> np.ndarray:
         """alpha [B] (float64) of each row (`AdaptiveCSACopilot.choose_alpha` after its probe call); `user_action`:
-        the restored action where the rule restores."""
+        the restored action where the rule restores, `original` then the action before it (for `restore_explained`)."""
         sigma_hat = np.sqrt(np.square((user_action - probe) * self.scale).sum(axis=-1, dtype=np.float32))
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
-        return np.minimum(alpha, cap) if cap < 1.0 else alpha
+        alpha = np.minimum(alpha, cap) if cap < 1.0 else alpha
+        explained = float(self.rule.get("restore_explained", 0.0))
+        if original is not None and explained > 0.0:  # `explained_by_restoration`: returned as restored
+            before = np.sqrt(np.square(original - probe).sum(-1, dtype=np.float32))
+            after = np.sqrt(np.square(user_action - probe).sum(-1, dtype=np.float32))
+            alpha = np.where((after <= np.float32(explained) * before) & (user_action != original).any(-1), 0.0, alpha)
+        return alpha
 
 
 def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_action: np.ndarray, cap: float,
@@ -100,8 +106,8 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
     else:
         probe = (call if probe_call is None else probe_call)(state, user_action, table.probe_alpha)
         if table.restores:  # CSA denoises the restored action; the probe (of a_u) is not its output
-            user_action = table.restore(user_action, probe)
-            alpha, probe = table.choose(user_action, probe, cap), None
+            original, user_action = user_action, table.restore(user_action, probe)
+            alpha, probe = table.choose(user_action, probe, cap, original), None
         else:
             alpha = table.choose(user_action, probe, cap)
         if probe_call is not None:  # another graph's output: never a level's
