@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
-from csa_lightning.copilots.adaptive import (ERROR_REFERENCE, GAIN, PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
+from csa_lightning.copilots.adaptive import (ERROR_REFERENCE, explained_by_restoration, GAIN, PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
                                              restore_magnitude, rule_alpha, sigma_to_alpha)
-from csa_lightning.runtime.adaptive import AdaptiveTable
+from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
 from csa_lightning.diffusion import edm
 from csa_lightning.envs import env_spec
 from csa_lightning.evaluation.copilots import build_copilots
@@ -441,6 +441,58 @@ def test_the_runtime_restores_as_the_torch_rule_does(csa):
     off = AdaptiveTable.from_metadata(json.loads(json.dumps(AdaptiveCSACopilot(csa[False], AdaptiveRule(restore_max=1.0)).table())),
                                       copilot.action_dim)
     assert table.restores and not off.restores
+
+
+def test_restoration_explains_a_slowed_action_not_a_noisy_one():
+    probe = torch.tensor([[0.4, -0.8]] * 4)
+    user = torch.tensor([[0.1, -0.2],     # a slowed copy: restored onto the probe, nothing left
+                         [0.45, -0.7],    # aligned, nearly as long, off the probe's line: restoration explains little
+                         [0.8, 0.4],      # orthogonal: not restored, so not explained
+                         [0.4, -0.8]])    # the probe itself: k = 1, nothing restored
+    restored = user * restore_magnitude(user, probe, RESTORING)[:, None]
+    assert explained_by_restoration(user, restored, probe, AdaptiveRule(restore_explained=0.5)).tolist() == [True, False, False, False]
+    assert explained_by_restoration(user, restored, probe, AdaptiveRule(restore_explained=0.99)).tolist() == [True, True, False, False]
+    for bad in (1.0, -0.1, True, "0.5"):
+        with pytest.raises(ValueError, match="restore_explained must be a number in"):
+            AdaptiveRule(restore_explained=bad)
+
+
+def slowed_copies(copilot: AdaptiveCSACopilot, s: np.ndarray, factor: float, iterations: int = 12) -> np.ndarray:
+    """User actions that are `factor` times their own probe (a fixed point: the probe moves little with a_u)."""
+    state, a = torch.from_numpy(s), torch.full((s.shape[0], copilot.action_dim), 0.1)
+    for _ in range(iterations):
+        a = factor * copilot.choose_alpha(state, a, 1.0).probe
+    return a.numpy()
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+def test_an_explained_row_is_returned_as_restored_and_the_others_denoised_as_before(csa, dagger):
+    # a large gain (the tiny student's actions are ~1e-3 long), so that the rule without it denoises the timid rows too
+    rule = AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0, restore_explained=0.5)
+    copilot = AdaptiveCSACopilot(csa[dagger], rule)
+    before = AdaptiveCSACopilot(csa[dagger], AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0))
+    s, a = batch(64, seed=8)
+    rng = np.random.default_rng(9)  # half timid (with a little noise, which the rule without it would denoise), half random
+    timid = slowed_copies(copilot, s[:32], 0.3)
+    a[:32] = timid + 0.05 * np.linalg.norm(timid, axis=1, keepdims=True) * rng.normal(size=(32, 2)).astype(np.float32)
+    out = copilot.act(s, a, 1.0)
+    choice = copilot.last_choice
+    explained = explained_by_restoration(torch.from_numpy(a), choice.restored, choice.probe, rule).numpy()
+    assert explained[:32].mean() > 0.9 and not explained[32:].all()
+    assert (before.choose_alpha(torch.from_numpy(s), torch.from_numpy(a), 1.0).alpha.numpy()[explained] > 0).mean() > 0.5
+    np.testing.assert_array_equal(out[explained], choice.restored.numpy()[explained])  # no second call: the restored action
+    assert (choice.alpha.numpy()[explained] == 0).all() and ((choice.alpha >= 0) & (choice.alpha <= 1)).all()
+    np.testing.assert_allclose(out[~explained], before.act(s, a, 1.0)[~explained], atol=1e-6)  # the rest: the rule without it
+    np.testing.assert_array_equal(copilot.act(s, a, 1.0), out)  # deterministic
+    table = AdaptiveTable.from_metadata(json.loads(json.dumps(copilot.table())), copilot.action_dim)  # the runtime agrees
+    probe = choice.probe.numpy()
+    restored = table.restore(a, probe)
+    assert (table.choose(restored, probe, 1.0, original=a) == choice.alpha.numpy()).mean() > 0.99
+    assert (table.choose(restored, probe, 1.0)[explained] > 0).mean() > 0.5  # without the original action: the rule without it
+    runtime_out, runtime_alpha = adaptive_act(lambda st, ua, level: csa[dagger].act(st, ua, level), table, s, a, 1.0)
+    same = runtime_alpha == choice.alpha.numpy()  # the runtime's whole act, over the torch graph: the same rows, the same actions
+    assert same.mean() > 0.99 and (runtime_alpha[explained] == 0).all()
+    np.testing.assert_allclose(runtime_out[same], out[same], atol=1e-5)
 
 
 @pytest.mark.parametrize("restore_max", [1.0, 5.0])

@@ -355,9 +355,10 @@ def with_adaptive_table(source: str, out: Path, edit) -> Path:
     return out
 
 
-def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path):
-    path = with_adaptive_table(exported_adaptive[1]["csa-adaptive"], tmp_path / "damaged.onnx",
-                               lambda table: {**table, "levels": table["levels"][:-1]})
+@pytest.mark.parametrize("edit", [lambda table: {**table, "levels": table["levels"][:-1]},
+                                  lambda table: {**table, "rule": {**table["rule"], "restore_explained": 1.5}}])
+def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path, edit):
+    path = with_adaptive_table(exported_adaptive[1]["csa-adaptive"], tmp_path / "damaged.onnx", edit)
     with pytest.raises(ValueError, match="inconsistent csa.adaptive table.*export --adaptive"):
         OnnxCopilot(path)
 

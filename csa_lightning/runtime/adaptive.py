@@ -3,8 +3,8 @@
 `csa_lightning.copilots.adaptive.AdaptiveCSACopilot._act` without torch: one probe call of the graph at
 sigma(probe_alpha), the rule's magnitude restoration where it is on (`restore_magnitude`: an action aligned with
 the probe lengthened onto it, within the data's action range), sigma_hat = ||(a_u - a_probe) * scale||_2 per row
-(the normalised RMS displacement, `noise_level`, of the restored action), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`),
-then one call per distinct level (level 0: a copy of a_u; the probe level: the probe's output).
+(the normalised RMS displacement, `noise_level`, of the restored action), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`;
+0 for a row that restoration explains, `restore_explained`), then one call per distinct level (level 0: a copy of a_u; the probe level: the probe's output).
 
 The lookup (thresholds, levels) and the per-dimension scale are not recomputed here: the export writes
 the torch copilot's own (`AdaptiveCSACopilot.table`) into the metadata (`csa.adaptive`), so the rule
@@ -59,14 +59,15 @@ class AdaptiveTable:
             bounds = [None if meta.get(k) is None else np.asarray(meta[k], np.float32) for k in ("action_min", "action_max")]
             table = cls(float(meta["probe_alpha"]), np.asarray(thresholds, np.float32),
                         np.asarray(meta["levels"], np.float64), np.asarray(meta["scale"], np.float32), dict(meta["rule"]), *bounds)
-            restore = (float(table.rule.get("restore_max", 1.0)), float(table.rule.get("restore_cos", 1.0)))
+            restore = (float(table.rule.get("restore_max", 1.0)), float(table.rule.get("restore_cos", 1.0)),
+                       float(table.rule.get("restore_explained", 0.0)))
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{source} has an unreadable csa.adaptive entry ({err!r}): re-export it with `export --adaptive`") from None
         t, levels, scale = table.thresholds, table.levels, table.scale
         if (levels.ndim != 1 or t.shape != (levels.size - 1,) or scale.shape != (action_dim,) or np.isnan(t).any()
                 or np.any(np.diff(t) < 0) or not np.isfinite(levels).all() or not np.isfinite(scale).all() or not (scale > 0).all()
                 or not (0.0 <= levels.min() and levels.max() <= 1.0)
-                or not (np.isfinite(restore).all() and restore[0] >= 1.0 and 0.0 < restore[1] <= 1.0)
+                or not (np.isfinite(restore).all() and restore[0] >= 1.0 and 0.0 < restore[1] <= 1.0 and 0.0 <= restore[2] < 1.0)
                 or (table.restores and any(b is None or b.shape != (action_dim,) or not np.isfinite(b).all()
                                            for b in (table.action_min, table.action_max)))):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
