@@ -452,6 +452,7 @@ def test_restoration_explains_a_slowed_action_not_a_noisy_one():
     restored = user * restore_magnitude(user, probe, RESTORING)[:, None]
     assert explained_by_restoration(user, restored, probe, AdaptiveRule(restore_explained=0.5)).tolist() == [True, False, False, False]
     assert explained_by_restoration(user, restored, probe, AdaptiveRule(restore_explained=0.99)).tolist() == [True, True, False, False]
+    assert AdaptiveRule().restore_explained == 0.5  # the method's rule (RESTORE_EXPLAINED)
     for bad in (1.0, -0.1, True, "0.5"):
         with pytest.raises(ValueError, match="restore_explained must be a number in"):
             AdaptiveRule(restore_explained=bad)
@@ -470,7 +471,7 @@ def test_an_explained_row_is_returned_as_restored_and_the_others_denoised_as_bef
     # a large gain (the tiny student's actions are ~1e-3 long), so that the rule without it denoises the timid rows too
     rule = AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0, restore_explained=0.5)
     copilot = AdaptiveCSACopilot(csa[dagger], rule)
-    before = AdaptiveCSACopilot(csa[dagger], AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0))
+    before = AdaptiveCSACopilot(csa[dagger], AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0, restore_explained=0.0))
     s, a = batch(64, seed=8)
     rng = np.random.default_rng(9)  # half timid (with a little noise, which the rule without it would denoise), half random
     timid = slowed_copies(copilot, s[:32], 0.3)

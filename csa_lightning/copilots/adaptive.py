@@ -19,7 +19,9 @@ is equally noisy. Here that noise level is *estimated* per action, in two studen
 Between 1 and 2 (`restore_magnitude`; `AdaptiveRule.restore_max` = 1 turns it off), an action that points where the probe
 points but is shorter is first lengthened onto the probe's magnitude along its own direction (raw units, within the
 data's action range), and step 2 reads the rest of its displacement as noise: a slowed action's flaw is a bias
-along the expert's direction, which the noise estimate alone reads as noise and answers with more assistance.
+along the expert's direction, which the noise estimate alone reads as noise and answers with more assistance. A
+restored row whose lengthening explains its displacement (`explained_by_restoration`, `AdaptiveRule.restore_explained`;
+0 turns it off) is returned as restored, alpha 0, with no second call: a timid expert action, not a noisy one.
 
 Meaning of the `alpha` argument of `act`: an upper bound on the per-row alpha (alpha = 1: the rule
 alone decides; alpha = 0: no assistance, as for every copilot). The chosen alpha stays in [0, 1].
@@ -102,12 +104,15 @@ RESTORE_COS = 0.9
 RESTORE_MAX = 5.0
 # A restored row whose restoration explains its displacement from the probe (`explained_by_restoration`: the restored
 # action at most RESTORE_EXPLAINED times as far from the probe as a_u was) is taken as the timid expert action it looks
-# like and returned as restored, with no second call; the others are denoised as before. 0: off (every restored row
-# denoised at the alpha of its remaining displacement). Why (README, "The restored action, not denoised"): on the
-# charger's slow pilot (30 traced episodes each, csa-adaptive, the table's student) restoration alone succeeds in
-# 100 % of them (report seed 0 and selection seed 0), restoration then denoising at the rule's alpha (0.14-0.21) in
-# 30 % and 10 %. 0.5 was set a priori: the remaining displacement at most half the first (a quarter of its square).
-RESTORE_EXPLAINED = 0.0
+# like and returned as restored, with no second call; the other rows are denoised as before. 0: off (every restored row
+# denoised at the alpha of its remaining displacement, the method's rule until 2026-12-23). Why: on the charger's slow
+# pilot (30 traced episodes each, csa-adaptive, the table's student) restoration alone succeeds in 100 % of them (report
+# seed 0 and selection seed 0), restoration then denoising at the rule's alpha (0.14-0.21) in 30 % and 10 %. 0.5 (the
+# displacement left at most half the first) was set before any run, and so was the rule for adopting it: no (task,
+# pilot, variant) cell significantly worse. At the paper's protocol (10 x 30 reported episodes, paired on the same
+# episodes as the rule without it; README, "The restored action, not denoised") charger slow went from 28.7 to 92.7 %
+# (csa-adaptive) and 0 to 6.3 % (dagger), charger laggy +1.7 (csa-adaptive), and the other 21 cells moved within noise.
+RESTORE_EXPLAINED = 0.5
 # CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
 # one csa-adaptive runs, so that both variants choose the same alpha and differ only in the call at the chosen level). The
 # intent of a flawed action is flawed: on the charger's slow pilot (30 traced episodes, report seed 0, the table's
