@@ -122,6 +122,8 @@ RESTORE_EXPLAINED = 0.5
 # as the method's rule; README, "CSA-dagger's probe without the intent"), 0 lifts charger slow from 0 to 21.7 %, peg slow
 # +7.7 and peg noised +3.0 points, and costs lander noisy -3.0 [-5.3, -0.7]; the other 8 cells are within noise. The rule
 # set before those runs (switch only if no cell is significantly worse) keeps 1, the method's; 0 stays to study.
+# Again with restore_explained (2026-12-23): 0 lifts dagger charger slow from 6.3 to 84.3 % and costs lander slow -1.3
+# [-2.7, -0.3], so the method still keeps 1.
 PROBE_INTENT = True
 
 
