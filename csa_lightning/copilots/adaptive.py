@@ -273,9 +273,11 @@ def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) ->
 def explained_by_restoration(user_action: Tensor, restored: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
     """[B] bool: rows that restoration explains, ||restored - a_p|| <= restore_explained * ||a_u - a_p|| (raw units) with
     restored != a_u: the rows the rule returns as restored (alpha 0) when `restore_explained` is on (> 0)."""
+    changed = (restored != user_action).any(-1)
+    if not bool(changed.any()):  # no row lengthened (the usual batch of a pilot that is not slow): nothing to measure
+        return changed
     before = (user_action - probe).norm(dim=-1)
-    after = (restored - probe).norm(dim=-1)
-    return (after <= rule.restore_explained * before) & (restored != user_action).any(-1)
+    return changed & ((restored - probe).norm(dim=-1) <= rule.restore_explained * before)
 
 
 def sigma_to_alpha(sigma: Tensor, sigma_min: float, sigma_max: float, rho: float) -> Tensor:

@@ -90,10 +90,11 @@ class AdaptiveTable:
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
         alpha = np.minimum(alpha, cap) if cap < 1.0 else alpha
         explained = float(self.rule.get("restore_explained", 0.0))
-        if original is not None and explained > 0.0:  # `explained_by_restoration`: returned as restored
+        changed = None if original is None or explained == 0.0 else (user_action != original).any(-1)
+        if changed is not None and changed.any():  # `explained_by_restoration`: returned as restored
             before = np.sqrt(np.square(original - probe).sum(-1, dtype=np.float32))
             after = np.sqrt(np.square(user_action - probe).sum(-1, dtype=np.float32))
-            alpha = np.where((after <= np.float32(explained) * before) & (user_action != original).any(-1), 0.0, alpha)
+            alpha = np.where(changed & (after <= np.float32(explained) * before), 0.0, alpha)
         return alpha
 
 
