@@ -397,9 +397,9 @@ class AdaptiveCSACopilot(Copilot):
         alphas, probe = choice.alpha, choice.probe
         if choice.restored is not None:  # CSA denoises the restored action; the probe (of a_u) is not its output, and
             user_action, probe = choice.restored, None  # CSA-dagger reads the restored action's intent (as the export's graph)
-        if self.csa.dagger and not self.rule.is_constant and (choice.restored is not None or not probe_intent):
-            intent, probe = self.csa.intent(state, user_action), None  # the denoised action's own intent; a plain probe is not its output
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
+        if self.csa.dagger and not self.rule.is_constant and (choice.restored is not None or not probe_intent) and levels[-1] > 0:
+            intent, probe = self.csa.intent(state, user_action), None  # the denoised action's own intent; a plain probe is not its output
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
             return self._at(state, user_action, levels[0], probe, intent)
         out = user_action.clone()
