@@ -15,7 +15,7 @@ p50 / p90 over `--repeats` interleaved calls.
 
 `--probe-check`: on expert-driven states, how well sigma_hat at each candidate probe level tracks the
 true deviation of each pilot's action (correlation and mean ratio); the rule's PROBE_ALPHA is the
-level with the best pooled correlation (copilots/adaptive.py).
+level with the best pooled correlation (copilots/adaptive_rule.py).
 
 `--gain-check g1,g2,...`: success / crash of the adaptive copilots (cap 1) at each gain on the lander's selection
 seeds (blocks 0, 1 of the "selection" stream, 30 episodes each, the protocol's own units), per pilot and
@@ -39,7 +39,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, noise_level, recorded_probe_error  # noqa: E402
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, noise_level  # noqa: E402
+from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_error  # noqa: E402
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.pilots import PAPER_EPS, make_pilot  # noqa: E402
 from csa_lightning.seeds import block_seeds  # noqa: E402

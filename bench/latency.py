@@ -47,7 +47,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from csa_lightning.copilots import CSA_ADAPTIVE, OWN_ALPHAS  # noqa: E402
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, recorded_probe_error  # noqa: E402
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot  # noqa: E402
+from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_error  # noqa: E402
 from csa_lightning.copilots.base import Copilot  # noqa: E402
 from csa_lightning.copilots.csa import CSACopilot  # noqa: E402
 from csa_lightning.copilots.ddpm import DDPMCopilot  # noqa: E402

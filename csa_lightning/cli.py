@@ -180,7 +180,7 @@ def _copilot_alphas(values: list[str] | None) -> dict[str, list[float]] | None:
 
 def _adaptive_rule(value: str | None) -> dict[str, float] | None:
     """`--adaptive_rule alpha_min=0.1,gain=0.5` (`AdaptiveRule.parse_overrides`); a malformed value exits with its message."""
-    from csa_lightning.copilots.adaptive import AdaptiveRule
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     try:
         return AdaptiveRule.parse_overrides(value)
@@ -200,7 +200,7 @@ def _evaluate(args: Sequence[str]) -> None:
                         "(the default for the adaptive copilots: their rule alone)")
     p.add_argument("--adaptive_rule", default=None, metavar="NAME=V,...",
                    help="overrides of the adaptive copilots' constants (AdaptiveRule), e.g. alpha_min=0.1,gain=0.5; "
-                        "default: the method's own, fixed once (copilots/adaptive.py)")
+                        "default: the method's own, fixed once (copilots/adaptive_rule.py)")
     p.add_argument("--seeds", type=int, default=None, help="number of reported seeds (the paper: 10)")
     p.add_argument("--selection_seeds", type=int, default=None, help="number of alpha-selection seeds (default 2)")
     p.add_argument("--episodes_per_seed", type=int, default=None, help="episodes per seed (the paper: 30)")

@@ -4,14 +4,17 @@ constant rule, and usable by `evaluate` under its registered names."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
 from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
-from csa_lightning.copilots.adaptive import (ERROR_REFERENCE, explained_by_restoration, GAIN, PROBE_ALPHA, AdaptiveCSACopilot, AdaptiveRule, alpha_levels, level_alpha, noise_level,
-                                             restore_magnitude, rule_alpha, sigma_to_alpha)
+from csa_lightning.copilots.adaptive import (AdaptiveCSACopilot, alpha_levels, explained_by_restoration, level_alpha, noise_level,
+                                            restore_magnitude, rule_alpha, sigma_to_alpha)
+from csa_lightning.copilots.adaptive_rule import ERROR_REFERENCE, GAIN, PROBE_ALPHA, AdaptiveRule
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
 from csa_lightning.diffusion import edm
 from csa_lightning.envs import env_spec
@@ -514,3 +517,21 @@ def test_without_the_probes_intent_the_dagger_variant_picks_csa_adaptives_alpha(
     with_intent.act(s, a, 1.0)
     assert not torch.equal(with_intent.last_choice.probe, mine.probe)  # the method's rule: the probe reads a_u's intent
     assert AdaptiveRule.from_settings(AdaptiveRule.parse_overrides("probe_intent=0")).probe_intent is False
+
+
+def test_the_rule_parses_and_checks_without_torch():
+    """The command line, the unit store and the export read the rule where no student runs (`copilots/adaptive_rule.py`):
+    parsing and checking an override must not import torch, and a bad one still names the constant."""
+    code = ("import sys\n"
+            "from csa_lightning.copilots.adaptive_rule import AdaptiveRule\n"
+            "rule = AdaptiveRule.from_settings(AdaptiveRule.parse_overrides('restore_explained=0.25,grid_levels=11'))\n"
+            "assert (rule.restore_explained, rule.grid_levels) == (0.25, 11), rule\n"
+            "try:\n"
+            "    AdaptiveRule.from_settings({'restore_explained': 1.0})\n"
+            "except ValueError as error:\n"
+            "    assert 'restore_explained' in str(error), error\n"
+            "else:\n"
+            "    raise AssertionError('restore_explained=1 was accepted')\n"
+            "print('torch' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "False", done.stdout + done.stderr

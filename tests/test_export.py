@@ -293,7 +293,8 @@ def exported_adaptive(exported):
                                               ("csa-dagger-adaptive", "no_restore", {"restore_max": 1.0}),
                                               ("csa-dagger-adaptive", "plain_probe", {"probe_intent": False})])
 def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name, path, rule):
-    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     ckpts, paths = exported_adaptive
     runtime = OnnxCopilot(paths[path])
@@ -318,7 +319,8 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
 
 
 def test_adaptive_export_carries_its_rule(exported_adaptive):
-    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     ckpts, paths = exported_adaptive
     default, gain1 = OnnxCopilot(paths["csa-adaptive"]).metadata, OnnxCopilot(paths["gain1"]).metadata
@@ -387,7 +389,8 @@ def test_the_gated_step_is_csa_dagger_at_gate_one_and_the_plain_student_at_zero(
 def test_adaptive_exports_carry_their_own_format_and_constant_rules_skip_the_probe(exported_adaptive, tmp_path):
     """Format 2 (a format-1-only runtime would run the graph as plain CSA at the cap); a constant rule makes no
     probe call, as in torch; level 0 returns a copy, never the caller's array."""
-    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     ckpts, paths = exported_adaptive
     assert OnnxCopilot(paths["csa-adaptive"]).metadata["format"] == 2 and OnnxCopilot(str(Path(paths["csa-adaptive"]).with_name("csa.onnx"))).metadata["format"] == 1

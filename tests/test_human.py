@@ -340,7 +340,8 @@ def played_adaptive(tmp_path_factory, student) -> Path:
 
 
 def test_play_adaptive_records_the_alpha_it_chose_under_the_cap(played_adaptive, student):
-    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     s = load_session(played_adaptive)
     d, meta = s.data, s.metadata

@@ -178,7 +178,7 @@ class RolloutCallback(Callback):
 
     def _probe_error(self, pl_module: L.LightningModule) -> float | None:
         """The live student's probe error, measured in this validation (`ConsistencyStudent.measured_probe_error`)."""
-        from csa_lightning.copilots.adaptive import probe_error_at
+        from csa_lightning.copilots.adaptive_rule import probe_error_at
 
         measure = getattr(pl_module, "measured_probe_error", None)
         return probe_error_at(measure() if callable(measure) else None, self.adaptive_rule.probe_alpha)
@@ -265,6 +265,6 @@ class RolloutCallback(Callback):
 
 
 def _rule(overrides: Mapping[str, float] | None):
-    from csa_lightning.copilots.adaptive import AdaptiveRule
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     return AdaptiveRule.from_settings(overrides)

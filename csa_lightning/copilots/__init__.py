@@ -27,7 +27,7 @@ COPILOT_NAMES: tuple[str, ...] = (NONE, CSA, CSA_DAGGER, EDM_TEACHER, EDM_TEACHE
 COPILOT_ALIASES: dict[str, str] = {"csa-joint": CSA_DAGGER, "edm-teacher-joint": EDM_TEACHER_DAGGER}  # 0.1 names
 # Copilots that choose alpha themselves, where the alpha of `act` only caps theirs: an evaluation gives
 # them this grid rather than the task's, so the cap is not swept per task and pilot (1.0: the rule alone;
-# their constants are fixed once per method, copilots/adaptive.py). `evaluate.copilot_alphas` overrides it.
+# their constants are fixed once per method, copilots/adaptive_rule.py). `evaluate.copilot_alphas` overrides it.
 OWN_ALPHAS: dict[str, tuple[float, ...]] = {CSA_ADAPTIVE: (1.0,), CSA_DAGGER_ADAPTIVE: (1.0,)}
 
 

@@ -26,9 +26,10 @@ restored row whose lengthening explains its displacement (`explained_by_restorat
 Meaning of the `alpha` argument of `act`: an upper bound on the per-row alpha (alpha = 1: the rule
 alone decides; alpha = 0: no assistance, as for every copilot). The chosen alpha stays in [0, 1].
 
-The constants are fixed once for the method, never per task or pilot (`AdaptiveRule`): the gain 0.5
+The constants are fixed once for the method, never per task or pilot (`AdaptiveRule`, in `copilots/adaptive_rule.py`
+with the data behind each): the gain 0.5
 and the probe level were each chosen once on the lander, pooled over its four pilots (`GAIN`,
-`PROBE_ALPHA`: the data behind them), alpha_min / alpha_max = 0 / 1 leave the rule unclipped, and the
+`PROBE_ALPHA`), alpha_min / alpha_max = 0 / 1 leave the rule unclipped, and the
 grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.constant(c)`
 (alpha_min == alpha_max == c) skips the probe and is exactly `CSACopilot` at alpha min(c, alpha).
 `evaluate.adaptive_rule` (`AdaptiveRule.from_settings`) overrides constants to study the rule.
@@ -50,211 +51,16 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping, NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 from csa_lightning.copilots import CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE
+from csa_lightning.copilots.adaptive_rule import AdaptiveRule, effective_gain, recorded_probe_error
 from csa_lightning.copilots.base import Copilot
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.diffusion import edm
-
-# The probe level: sigma(0.4) ~ 0.97 ~ 2 sigma_data (c_skip ~ 0.21), large enough to pull a flawed action
-# onto the expert's, small enough to stay near a_u's own mode. Chosen once, on lander states the expert
-# visits, pooled over the four pilots (`bench/adaptive_alpha.py --probe-check`, an older demo student): of
-# probes 0.3 / 0.4 / 0.5 / 0.69 (0.69: the public code's evaluation level, sigma ~ 11.5), 0.4's sigma_hat
-# tracks the true deviation ||a_u - a_expert|| / sqrt(A) best (pooled correlation 0.85 vs 0.82 / 0.83 /
-# 0.80) with est / true 0.86-1.17 per pilot at gain 1. No success rate was used; never re-tuned per task.
-PROBE_ALPHA = 0.4
-# The level CSA denoises from is gain * sigma_hat. Gain 1 would be the estimator read literally; it
-# over-assists (sigma_hat also holds the student's own error, ~0.1 on expert actions, and the slow
-# pilot's bias is not noise). Chosen once, pooled over the lander's four pilots on the 2 x 30 selection
-# episodes (never the reported ones), cap 1, an older demo student (`bench/adaptive_alpha.py
-# --gain-check`): pooled success 94.6 / 95.0 / 95.0 / 94.6 / 88.8 / 72.9 % at gain 0.25 / 0.35 / 0.5 /
-# 0.7 / 1 / 1.4, a plateau over 0.25-0.7; 0.5 is its middle. Kept for every task and pilot.
-GAIN = 0.5
-# The per-row alpha is rounded to the public CSA code's 30-level grid (alpha = t / 29, reference
-# facts: "30-level grid, level index 9"): <= 30 distinct levels per batch, so CSACopilot's per-alpha
-# constants stay cached (its LRU holds 32) and rows at one level share one graph call.
-GRID_LEVELS = 30
-# The probe error the gain was chosen at: the lander demo student's (on which GAIN was chosen) median sigma_hat on 3,000
-# of its dataset rows' expert actions (its checkpoint, measured on its validation rows, records 0.0673: gain 0.474 there).
-# A student of probe error e runs GAIN * ERROR_REFERENCE / e, so that one constant carries the rule to other tasks'
-# students (whose errors are 2-3x lower on the ManiSkill tasks). Chosen once, never per task: at the paper's protocol
-# (10 x 30 reported episodes, the same episodes for both) on the peg's and charger's students, it beat the unscaled
-# rule in 10 of 14 (task, pilot, variant) cells, with 3 within noise and 1 below (README, "Three students of one
-# session"); 0 turns it off (the unscaled rule, the method's until 2026-12-22).
-ERROR_REFERENCE = 0.0638
-# Magnitude restoration (`restore_magnitude`): a user action that points where the probe points (cosine >= RESTORE_COS)
-# but is shorter is read as a timid action, not a noisy one, and lengthened onto the probe's magnitude, at most
-# RESTORE_MAX times (1: off). The slow pilot's flaw is a bias along the expert's own direction (README, "Two weak spots":
-# a fix has to raise the slowed action's magnitude, not add a smaller shift), which the noise estimate alone reads as
-# noise and answers with more assistance. Both constants were set a priori, not on success rates: 0.9 (about 25
-# degrees) is a cosine that a uniformly random 7-D action (the noisy pilot's on ManiSkill) reaches to a given direction
-# with probability below 0.3 % (12-16 % in the lander's 2-D), and 5 restores the slowest pilot of our configs (eps 0.78,
-# factor 0.22) to within 10 %. On since 2026-12-22 (third session), after the paper's protocol (10 x 30 reported
-# episodes, the same episodes with and without it; README, "The slow pilot's bias, restored"): the slow pilot went from
-# 0.3 to 98.0 % (peg, csa-adaptive), 0.7 to 90.7 % (peg, dagger), 92.7 to 96.7 / 96.0 to 98.0 % (lander), and no other
-# (task, pilot, variant) cell moved beyond noise; charger slow 0 to 28.7 % (csa-adaptive; dagger still 0), its other
-# pilots within 2.4 points of the rule without it (another run, unpaired). `restore_max=1` is the rule without it.
-RESTORE_COS = 0.9
-RESTORE_MAX = 5.0
-# A restored row whose restoration explains its displacement from the probe (`explained_by_restoration`: the restored
-# action at most RESTORE_EXPLAINED times as far from the probe as a_u was) is taken as the timid expert action it looks
-# like and returned as restored, with no second call; the other rows are denoised as before. 0: off (every restored row
-# denoised at the alpha of its remaining displacement, the method's rule until 2026-12-23). Why: on the charger's slow
-# pilot (30 traced episodes each, csa-adaptive, the table's student) restoration alone succeeds in 100 % of them (report
-# seed 0 and selection seed 0), restoration then denoising at the rule's alpha (0.14-0.21) in 30 % and 10 %. 0.5 (the
-# displacement left at most half the first) was set before any run, and so was the rule for adopting it: no (task,
-# pilot, variant) cell significantly worse. At the paper's protocol (10 x 30 reported episodes, paired on the same
-# episodes as the rule without it; README, "The restored action, not denoised") charger slow went from 28.7 to 92.7 %
-# (csa-adaptive) and 0 to 6.3 % (dagger), charger laggy +1.7 (csa-adaptive), and the other 21 cells moved within noise.
-RESTORE_EXPLAINED = 0.5
-# CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
-# one csa-adaptive runs, so that both variants choose the same alpha and differ only in the call at the chosen level). The
-# intent of a flawed action is flawed: on the charger's slow pilot (30 traced episodes, report seed 0, the table's
-# student) the dagger probe of a slowed action points away from it (median cosine 0.55, 18 % of steps restored, the
-# gripper flipped on 22 % of steps, 0 % success), where the plain probe is aligned with it (median cosine 0.995, 99 %
-# restored, 0.8 % flipped, 33 % success). At the paper's protocol (10 x 30 reported episodes, paired on the same episodes
-# as the method's rule; README, "CSA-dagger's probe without the intent"), 0 lifts charger slow from 0 to 21.7 %, peg slow
-# +7.7 and peg noised +3.0 points, and costs lander noisy -3.0 [-5.3, -0.7]; the other 8 cells are within noise. The rule
-# set before those runs (switch only if no cell is significantly worse) keeps 1, the method's; 0 stays to study.
-# Again with restore_explained (2026-12-23): 0 lifts dagger charger slow from 6.3 to 84.3 % and costs lander slow -1.3
-# [-2.7, -0.3], so the method still keeps 1.
-PROBE_INTENT = True
-
-
-@dataclass(frozen=True)
-class AdaptiveRule:
-    """The per-row alpha rule's constants, fixed once per method (module docstring: where each comes from)."""
-
-    probe_alpha: float = PROBE_ALPHA
-    gain: float = GAIN
-    alpha_min: float = 0.0
-    alpha_max: float = 1.0
-    grid_levels: int = GRID_LEVELS
-    # the probe error the gain is relative to (`ERROR_REFERENCE`, `effective_gain`); 0: the unscaled rule
-    error_reference: float = ERROR_REFERENCE
-    # magnitude restoration (`RESTORE_COS`, `restore_magnitude`): the largest lengthening of an aligned action; 1: off
-    restore_max: float = RESTORE_MAX
-    restore_cos: float = RESTORE_COS
-    # a restored row returned as restored (no second call) when restoration explains its displacement (`RESTORE_EXPLAINED`)
-    restore_explained: float = RESTORE_EXPLAINED
-    # CSA-dagger's probe under a_u's intent (True) or the plain student's probe (False, `PROBE_INTENT`); CSA ignores it
-    probe_intent: bool = PROBE_INTENT
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.probe_intent, bool):  # the command line's probe_intent=0 / =1 arrive as numbers
-            if not (isinstance(self.probe_intent, (int, float)) and self.probe_intent in (0, 1)):
-                raise ValueError(f"AdaptiveRule.probe_intent must be 0 or 1 (false / true), got {self.probe_intent!r}")
-            object.__setattr__(self, "probe_intent", bool(self.probe_intent))
-        for name in ("probe_alpha", "alpha_min", "alpha_max"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
-                raise ValueError(f"AdaptiveRule.{name} must be a number in [0, 1], got {value!r}")
-        if self.alpha_min > self.alpha_max:
-            raise ValueError(f"AdaptiveRule.alpha_min ({self.alpha_min}) must not exceed alpha_max ({self.alpha_max})")
-        if isinstance(self.gain, bool) or not isinstance(self.gain, (int, float)) or not (math.isfinite(self.gain) and self.gain >= 0.0):
-            raise ValueError(f"AdaptiveRule.gain must be a finite number >= 0, got {self.gain!r}")
-        if isinstance(self.error_reference, bool) or not isinstance(self.error_reference, (int, float)) or not (
-                math.isfinite(self.error_reference) and self.error_reference >= 0.0):
-            raise ValueError(f"AdaptiveRule.error_reference must be a finite number >= 0 (0: off), got {self.error_reference!r}")
-        if isinstance(self.restore_max, bool) or not isinstance(self.restore_max, (int, float)) or not (
-                math.isfinite(self.restore_max) and self.restore_max >= 1.0):
-            raise ValueError(f"AdaptiveRule.restore_max must be a finite number >= 1 (1: off), got {self.restore_max!r}")
-        if isinstance(self.restore_cos, bool) or not isinstance(self.restore_cos, (int, float)) or not 0.0 < self.restore_cos <= 1.0:
-            raise ValueError(f"AdaptiveRule.restore_cos must be a number in (0, 1], got {self.restore_cos!r}")
-        if isinstance(self.restore_explained, bool) or not isinstance(self.restore_explained, (int, float)) or not (
-                0.0 <= self.restore_explained < 1.0):
-            raise ValueError(f"AdaptiveRule.restore_explained must be a number in [0, 1) (0: off), got {self.restore_explained!r}")
-        if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
-            raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
-                             f"the levels, the probe and the cap), got {self.grid_levels!r}")
-        if not self.is_constant and self.probe_alpha == 0.0:
-            raise ValueError("AdaptiveRule.probe_alpha must be > 0: at alpha 0 the probe returns a_u and measures nothing")
-        if self.error_reference > 0 and self.probe_alpha != PROBE_ALPHA and not self.is_constant:
-            raise ValueError(f"AdaptiveRule.error_reference needs probe_alpha {PROBE_ALPHA}: students record their probe error at "
-                             f"that level only (csa.probe_error), got probe_alpha {self.probe_alpha}; to study another probe "
-                             "level, set error_reference=0 (the unscaled rule) as well")
-
-    @classmethod
-    def from_settings(cls, settings: "Mapping[str, Any] | None") -> "AdaptiveRule":
-        """The method's rule with a config's overrides (`evaluate.adaptive_rule`, e.g. {alpha_min: 0.1});
-        an unknown name is an error that lists the known ones."""
-        settings = dict(settings or {})
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(settings) - set(known))
-        if unknown:
-            raise ValueError(f"adaptive_rule: unknown constant(s) {unknown}; known: {known}")
-        return cls(**settings)
-
-    @classmethod
-    def parse_overrides(cls, text: str | None) -> dict[str, float] | None:
-        """The command-line form of the overrides, "alpha_min=0.1,gain=0.5" -> {"alpha_min": 0.1, "gain": 0.5}
-        (`evaluate`, `play` and `export --adaptive_rule`; grid_levels an integer); None for none. A malformed item
-        is a ValueError; `from_settings` then checks the names and the rule its ranges."""
-        if not text:
-            return None
-        out: dict[str, float] = {}
-        for item in text.split(","):
-            name, sep, number = (part.strip() for part in item.partition("="))
-            if not sep or not name or not number:
-                raise ValueError(f"adaptive_rule takes NAME=V[,NAME=V...], e.g. alpha_min=0.1; got {text!r}")
-            try:
-                out[name] = int(number) if name == "grid_levels" and number.isdigit() else float(number)
-            except ValueError:
-                raise ValueError(f"adaptive_rule: {name}={number!r} is not a number") from None
-        return out
-
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
-
-    @classmethod
-    def constant(cls, alpha: float) -> "AdaptiveRule":
-        """The rule that always picks `alpha`: the fixed CSA copilot (no probe call)."""
-        return cls(alpha_min=alpha, alpha_max=alpha)
-
-    @property
-    def is_constant(self) -> bool:
-        return self.alpha_min == self.alpha_max
-
-
-def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> float:
-    """The gain a copilot runs: `rule.gain`, or with `error_reference` the gain scaled to this student's probe error.
-    A student that records no probe error runs `rule.gain` unscaled, with a warning that says how to scale it; a
-    recorded error that is not a finite positive number is an error."""
-    if rule.error_reference == 0.0 or rule.is_constant:
-        return rule.gain
-    if probe_error is None:
-        warnings.warn(f"{name}: this student records no probe error (csa.probe_error, measured at each validation of "
-                      f"distillation; older checkpoints lack it), so the rule's gain {rule.gain} runs unscaled by error_reference "
-                      f"{rule.error_reference}: re-distil the student or pass probe_error= to scale it, or set adaptive_rule "
-                      "error_reference=0 to silence this", UserWarning, stacklevel=3)
-        return rule.gain
-    if not (math.isfinite(probe_error) and probe_error > 0):
-        raise ValueError(f"{name}: the rule's error_reference needs a finite positive probe error (csa.probe_error), got "
-                         f"{probe_error!r}: re-distil the student, pass probe_error=, or set adaptive_rule error_reference=0")
-    return rule.gain * rule.error_reference / probe_error
-
-
-def recorded_probe_error(path: str | os.PathLike, probe_alpha: float) -> float | None:
-    """The student's probe error as its checkpoint recorded it at `probe_alpha` (None: not recorded there): the plain
-    (csa-adaptive) probe's, the task's scale, for both variants. The dagger probe's own is lower by what the intent
-    adds (lander, 3,000 dataset rows: 0.054 against 0.064), and scaling by it would move the dagger rule off the one
-    tuned on the lander."""
-    from csa_lightning.modules.base import load_checkpoint
-
-    return probe_error_at(load_checkpoint(path, "consistency_student")["csa"].get("probe_error"), probe_alpha)
-
-
-def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> float | None:
-    """The scale of a probe-error record (`csa.probe_error`, `ConsistencyStudent.measured_probe_error`): its plain
-    (csa-adaptive) entry if it was measured at `probe_alpha`, else None."""
-    record = record or {}
-    return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
 def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
@@ -445,6 +251,5 @@ class AdaptiveCSACopilot(Copilot):
         return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1
 
 
-__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "effective_gain", "probe_error_at", "recorded_probe_error", "PROBE_ALPHA", "AdaptiveCSACopilot", "AdaptiveRule", "AlphaChoice", "alpha_levels", "level_alpha",
-           "noise_level", "restore_magnitude", "rule_alpha", "sigma_to_alpha", "RESTORE_COS", "RESTORE_MAX", "PROBE_INTENT",
-           "RESTORE_EXPLAINED", "explained_by_restoration"]
+__all__ = ["AdaptiveCSACopilot", "AlphaChoice", "alpha_levels", "explained_by_restoration", "level_alpha", "noise_level",
+           "restore_magnitude", "rule_alpha", "sigma_to_alpha"]

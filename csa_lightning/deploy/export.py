@@ -53,7 +53,8 @@ import torch
 
 from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_bytes
-from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, recorded_probe_error
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_error
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act

@@ -39,7 +39,8 @@ def build_copilots(names: tuple[str, ...], checkpoints: Mapping[str, str], spec:
 
             copilots[name] = CSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER, device=device)
         elif name in (CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE):  # alpha per step; the swept alpha is its upper bound
-            from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+            from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+            from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
             copilots[name] = AdaptiveCSACopilot.from_checkpoint(paths[0], dagger=name == CSA_DAGGER_ADAPTIVE, device=device,
                                                                 rule=AdaptiveRule.from_settings(adaptive_rule))

@@ -43,7 +43,7 @@ class EvaluationPlan:
     # copilot -> its own alpha grid instead of `alphas` (default: copilots.OWN_ALPHAS, e.g. csa-adaptive at 1.0)
     copilot_alphas: Mapping[str, Sequence[float]] = field(default_factory=dict)
     # overrides of the adaptive copilots' constants (`AdaptiveRule` fields, e.g. {alpha_min: 0.1}); empty: the
-    # method's own, fixed once (copilots/adaptive.py). For studying the rule: tuning it per task is what it avoids
+    # method's own, fixed once (copilots/adaptive_rule.py). For studying the rule: tuning it per task is what it avoids
     adaptive_rule: Mapping[str, float] = field(default_factory=dict)
     seeds: Sequence[int] = tuple(range(PAPER_SEEDS))
     selection_seeds: Sequence[int] = tuple(range(SELECTION_SEEDS))
@@ -102,7 +102,7 @@ def _copilot_alphas(value: Any) -> dict[str, tuple[float, ...]]:
 
 def _adaptive_rule(value: Any) -> dict[str, float]:
     """The overrides as a plain dict, checked once by `AdaptiveRule` itself (names and ranges)."""
-    from csa_lightning.copilots.adaptive import AdaptiveRule
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     if not isinstance(value, Mapping):
         raise ValueError(f"adaptive_rule must map AdaptiveRule constants to numbers, e.g. {{alpha_min: 0.1}}, got {value!r}")

@@ -29,7 +29,7 @@ import numpy as np
 from csa_lightning.artefacts import file_sha256
 from csa_lightning.atomic import atomic_write_json
 from csa_lightning.copilots import CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE
-from csa_lightning.copilots.adaptive import AdaptiveRule
+from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 from csa_lightning.evaluation.copilots import CHECKPOINTS_READ
 from csa_lightning.evaluation.rollout import RolloutResult
 from csa_lightning.versions import library_versions

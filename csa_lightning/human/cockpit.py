@@ -174,7 +174,8 @@ def session_copilot(checkpoint: str | os.PathLike, dagger: bool = False, adaptiv
     copilot: Copilot = csa
     record = {**checkpoint_record(checkpoint, csa.name, dagger), "sigma_min": csa.sigma_min, "sigma_max": csa.sigma_max, "rho": csa.rho}
     if adaptive:
-        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule, recorded_probe_error
+        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+        from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_error
 
         rule = AdaptiveRule.from_settings(adaptive_rule)
         copilot = AdaptiveCSACopilot(csa, rule, recorded_probe_error(checkpoint, rule.probe_alpha))

@@ -271,7 +271,7 @@ def load_copilot(pipe, student: str | None, dagger: bool, warm_alpha: float, ada
                  adaptive_rule: str | None = None):
     """The copilot (`cockpit.session_copilot`) from `student` or the pipeline's artefact, compiled and warmed
     up; (copilot, record). Every problem is a SystemExit that says what to do."""
-    from csa_lightning.copilots.adaptive import AdaptiveRule
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
     from csa_lightning.human.cockpit import session_copilot
 
     path = Path(student) if student else Path(pipe.artefact("student"))

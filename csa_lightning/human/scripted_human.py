@@ -136,7 +136,7 @@ def main(args: Sequence[str] | None = None) -> Path:
     if (ns.adaptive or ns.adaptive_rule) and not ns.student:
         raise SystemExit("scripted_human: --adaptive / --adaptive_rule need --student <checkpoint>")
     if ns.student:
-        from csa_lightning.copilots.adaptive import AdaptiveRule
+        from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
         try:
             copilot, record = session_copilot(ns.student, ns.dagger, ns.adaptive, AdaptiveRule.parse_overrides(ns.adaptive_rule))

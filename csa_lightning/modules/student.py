@@ -180,7 +180,8 @@ class ConsistencyStudent(TransitionModule):
     def probe_displacements(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """copilot name -> sigma_hat [B] of the adaptive copilots' probe on the expert's own actions (the data's):
         the displacement the rule reads as noise when there is none (`copilots.adaptive.noise_level`)."""
-        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AdaptiveRule
+        from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+        from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
         out = {}
         for dagger in (False, True) if self.forward_model is not None else (False,):  # sigma_hat: the probe alone, no gain
@@ -199,7 +200,7 @@ class ConsistencyStudent(TransitionModule):
         rows = {name: torch.cat(values) for name, values in getattr(self, "_probe_rows", {}).items() if values}
         if not rows:
             return None
-        from csa_lightning.copilots.adaptive import PROBE_ALPHA
+        from csa_lightning.copilots.adaptive_rule import PROBE_ALPHA
 
         return {"probe_alpha": PROBE_ALPHA, "rows": int(next(iter(rows.values())).numel()), **{k: float(v.median()) for k, v in rows.items()}}
 
