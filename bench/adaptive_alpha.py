@@ -6,8 +6,9 @@
     .venv/bin/python bench/adaptive_alpha.py --student ... --gain-check 0.25,0.5,1   # where GAIN came from
 
 Default: rolls `--episodes` episodes per surrogate pilot (the task of `--config`, default the lander
-with the paper's eps; episode seeds = the first ones of reported seed 0, csa_lightning.seeds) with `csa-adaptive` at alpha (its cap) 1 and plots, per
-pilot, the alpha chosen at each step and, for the first episode, the estimated noise level sigma_hat
+with the paper's eps; episode seeds = the first ones of reported seed 0, csa_lightning.seeds) with `csa-adaptive`
+(`--dagger`: `csa-dagger-adaptive`) at alpha (its cap) 1 and plots, per pilot, the alpha chosen at each step (with the
+steps returned as restored, `explained_by_restoration`, and their share in the summary) and, for the first episode, the estimated noise level sigma_hat
 against the true one ||a_u - a_expert||_2 / sqrt(A) (normalised units) -> `--out` (PNG) + a JSON summary.
 Then one `act` at batch 1 (numpy in, as in a rollout) on states from those episodes: fixed CSA at
 alpha 0.3 vs adaptive (and CSA-dagger vs CSA-dagger-adaptive when the student has a forward model),
@@ -62,7 +63,7 @@ def trace(copilot: AdaptiveCSACopilot, task: Task, pilot_name: str, eps: float, 
     obs = env.reset(block_seeds("report", 0, 0, episodes))
     pilot.reset(episodes, 0)
     done = np.zeros(episodes, bool)
-    alpha, sigma_hat, truth = ([[] for _ in range(episodes)] for _ in range(3))
+    alpha, sigma_hat, truth, explained = ([[] for _ in range(episodes)] for _ in range(4))
     states = []
     info: dict = {}
     for _ in range(spec.max_episode_steps):
@@ -73,8 +74,11 @@ def trace(copilot: AdaptiveCSACopilot, task: Task, pilot_name: str, eps: float, 
         action[live] = copilot.act(obs["observation"][live], user[live], 1.0)
         choice = copilot.last_choice
         t = true_noise(copilot.csa, user[live], expert[live])
+        # a row returned as restored (`explained_by_restoration`): lengthened, then alpha 0
+        lengthened = np.zeros(len(live), bool) if choice.restored is None else (choice.restored.numpy() != user[live].astype(np.float32)).any(-1)
         for j, i in enumerate(live):
             alpha[i].append(float(choice.alpha[j]))
+            explained[i].append(bool(lengthened[j] and choice.alpha[j] == 0))
             sigma_hat[i].append(float(choice.sigma_hat[j]))
             truth[i].append(float(t[j]))
         states.append((obs["observation"][live].copy(), user[live].copy()))
@@ -83,11 +87,11 @@ def trace(copilot: AdaptiveCSACopilot, task: Task, pilot_name: str, eps: float, 
         if done.all():
             break
     env.close()
-    return {"alpha": alpha, "sigma_hat": sigma_hat, "true_noise": truth, "success": info["success"].astype(bool).tolist(),
+    return {"alpha": alpha, "sigma_hat": sigma_hat, "true_noise": truth, "explained": explained, "success": info["success"].astype(bool).tolist(),
             "crash": info["crash"].astype(bool).tolist(), "states": states}
 
 
-def plot(traces: dict, path: str, env: str) -> None:
+def plot(traces: dict, path: str, env: str, copilot_name: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,7 +102,9 @@ def plot(traces: dict, path: str, env: str) -> None:
         ax = axes[0, k]
         for i, a in enumerate(tr["alpha"]):
             outcome = "success" if tr["success"][i] else ("crash" if tr["crash"][i] else "timeout")
-            ax.plot(a, lw=0.8, label=f"ep {i} ({outcome})")
+            line, = ax.plot(a, lw=0.8, label=f"ep {i} ({outcome})")
+            steps = np.flatnonzero(tr["explained"][i])
+            ax.plot(steps, np.zeros(len(steps)), "|", ms=4, color=line.get_color())  # returned as restored
         ax.set_title(f"{name} (eps {tr['eps']:g})")
         ax.set_ylim(-0.02, 1.02)
         ax.set_ylabel("chosen alpha")
@@ -109,7 +115,7 @@ def plot(traces: dict, path: str, env: str) -> None:
         ax.set_xlabel("step (episode 0)")
         ax.set_ylabel("noise level (normalised)")
         ax.legend(fontsize=7, loc="upper right")
-    fig.suptitle(f"csa-adaptive on {env}: alpha per step (cap 1), and the noise estimate behind it")
+    fig.suptitle(f"{copilot_name} on {env}: alpha per step (cap 1; ticks at 0: returned as restored), and the noise estimate behind it")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -120,7 +126,8 @@ def latency(adaptive: AdaptiveCSACopilot, csa: CSACopilot, states: list, repeats
     pairs = [(s[i:i + 1], u[i:i + 1]) for s, u in states for i in range(len(s))]
     rng = np.random.default_rng(0)
     picks = rng.integers(len(pairs), size=repeats + 50)
-    copilots = {"csa@0.3": (csa, 0.3), "csa-adaptive@1": (adaptive, 1.0)}
+    plain = adaptive if not adaptive.csa.dagger else AdaptiveCSACopilot(csa, adaptive.rule, adaptive.probe_error)
+    copilots = {"csa@0.3": (csa, 0.3), "csa-adaptive@1": (plain, 1.0)}
     if csa.forward_model is not None:
         dagger = csa.with_dagger(True)
         copilots.update({"csa-dagger@0.3": (dagger, 0.3), "csa-dagger-adaptive@1": (AdaptiveCSACopilot(dagger, adaptive.rule, adaptive.probe_error), 1.0)})
@@ -216,6 +223,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--repeats", type=int, default=2000)
     p.add_argument("--out", default="/tmp/adaptive_alpha.png")
+    p.add_argument("--dagger", action="store_true", help="trace csa-dagger-adaptive instead of csa-adaptive (default mode)")
     p.add_argument("--probe-check", action="store_true")
     p.add_argument("--gain-check", default=None, help="comma-separated gains to compare on the selection seeds")
     p.add_argument("--rule-check", default=None, help="rules to compare on the selection seeds, ';'-separated AdaptiveRule "
@@ -237,11 +245,11 @@ def main() -> None:
     if args.probe_check:
         print(json.dumps(probe_check(CSACopilot.from_checkpoint(args.student), task, 8, 200), indent=1))
         return
-    adaptive = AdaptiveCSACopilot.from_checkpoint(args.student)
+    adaptive = AdaptiveCSACopilot.from_checkpoint(args.student, dagger=args.dagger)
     traces = {}
     for name, eps in task.eps.items():
         traces[name] = {"eps": eps, **trace(adaptive, task, name, eps, args.episodes)}
-    plot(traces, args.out, task.env)
+    plot(traces, args.out, task.env, adaptive.name)
     states = [st for tr in traces.values() for st in tr.pop("states")]
     summary = {
         "student": args.student,
@@ -249,14 +257,16 @@ def main() -> None:
         "eps": dict(task.eps),
         "plot": args.out,
         "alpha_mean_per_pilot": {k: float(np.mean([x for ep in tr["alpha"] for x in ep])) for k, tr in traces.items()},
+        "copilot": adaptive.name,
+        "explained_share_per_pilot": {k: float(np.mean(sum(tr["explained"], []))) for k, tr in traces.items()},
         "alpha_quantiles_per_pilot": {k: np.quantile([x for ep in tr["alpha"] for x in ep], [0.1, 0.5, 0.9]).round(3).tolist() for k, tr in traces.items()},
         "sigma_hat_vs_true_corr": {k: float(np.corrcoef(sum(tr["sigma_hat"], []), sum(tr["true_noise"], []))[0, 1]) for k, tr in traces.items()},
         "outcomes": {k: {"success": tr["success"], "crash": tr["crash"]} for k, tr in traces.items()},
-        "latency_batch1": latency(adaptive, adaptive.csa, states, args.repeats),
+        "latency_batch1": latency(adaptive, adaptive.csa.with_dagger(False), states, args.repeats),
         "threads": torch.get_num_threads(),
     }
     with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
-        json.dump({**summary, "traces": {k: {kk: tr[kk] for kk in ("alpha", "sigma_hat", "true_noise")} for k, tr in traces.items()}}, f)
+        json.dump({**summary, "traces": {k: {kk: tr[kk] for kk in ("alpha", "sigma_hat", "true_noise", "explained")} for k, tr in traces.items()}}, f)
     print(json.dumps(summary, indent=1))
 
 
