@@ -151,6 +151,8 @@ def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, mo
     inner = csa[True].with_dagger(True)
     copilot = AdaptiveCSACopilot(inner, rule)
     s, a = batch(32, seed=4)
+    copilot.act(s[:4], np.full_like(a[:4], 1e-3), 1.0)
+    a[:4] = 0.05 * copilot.last_choice.probe.numpy()  # timid actions along the probe, for the rule to lengthen
     reference = copilot.act(s[:1], a[:1], 1.0)
     calls = {"intent": 0, "act": 0}
     intent, act = inner.intent, inner._act
@@ -160,10 +162,35 @@ def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, mo
     choice = copilot.last_choice
     assert calls == {"intent": intents, "act": 0} and len(torch.unique(choice.alpha)) > 1
     assert copilot.extra_calls(1.0) == intents
+    if intents == 2:  # the second call is the lengthened rows' intent: this batch has some
+        assert (choice.restored != torch.from_numpy(a)).any()
     np.testing.assert_array_equal(copilot.act(s[:1], a[:1], 1.0), reference)  # batch 1: the same bits as before
     denoised = a if choice.restored is None else choice.restored.numpy()  # what CSA-dagger denoises, with its own intent
     for i, alpha in enumerate(choice.alpha.tolist()):  # and every row is CSA-dagger at its alpha
         np.testing.assert_allclose(out[i], csa[True].act(s[i], denoised[i], alpha), atol=1e-6)
+
+
+def test_an_act_that_lengthens_no_row_runs_the_forward_model_once(csa, monkeypatch):
+    """The restored action's intent is computed only when a row was lengthened: otherwise it is a_u's, already known."""
+    inner = csa[True].with_dagger(True)
+    copilot = AdaptiveCSACopilot(inner, AdaptiveRule())
+    s, a = batch(64, seed=5)
+    copilot.act(s, a, 1.0)
+    kept = ~(copilot.last_choice.restored != torch.from_numpy(a)).any(-1).numpy()  # the rows restoration leaves alone
+    s, a = s[kept], a[kept]
+    assert len(a) > 8
+    reference = [copilot.act(s[i:i + 1], a[i:i + 1], 1.0) for i in range(4)]
+    calls = {"intent": 0}
+    intent = inner.intent
+    monkeypatch.setattr(inner, "intent", lambda *x: calls.__setitem__("intent", calls["intent"] + 1) or intent(*x))
+    out = copilot.act(s, a, 1.0)
+    assert calls["intent"] == 1 and torch.equal(copilot.last_choice.restored, torch.from_numpy(a))
+    for i, alpha in enumerate(copilot.last_choice.alpha.tolist()):  # every row is still CSA-dagger at its alpha
+        np.testing.assert_allclose(out[i], csa[True].act(s[i], a[i], alpha), atol=1e-6)
+    with monkeypatch.context() as m:  # batch 1: the same bits as an act that recomputes the intent
+        m.setattr(torch, "equal", lambda *x: False)
+        for i in range(4):
+            np.testing.assert_array_equal(copilot.act(s[i:i + 1], a[i:i + 1], 1.0), reference[i])
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -41,7 +41,7 @@ runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
-when the rule restores, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
+when the rule lengthens a row, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
 alpha it picks csa-adaptive's, and the forward model runs once, for the denoised action). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
@@ -201,10 +201,12 @@ class AdaptiveCSACopilot(Copilot):
         intent = self.csa.intent(state, user_action) if probe_intent else None
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
-        if choice.restored is not None:  # CSA denoises the restored action; the probe (of a_u) is not its output, and
+        # no row lengthened (the usual batch of a pilot that is not slow): a_u is what CSA denoises, its intent and probe stand
+        lengthened = choice.restored is not None and not torch.equal(choice.restored, user_action)
+        if lengthened:  # CSA denoises the restored action; the probe (of a_u) is not its output, and
             user_action, probe = choice.restored, None  # CSA-dagger reads the restored action's intent (as the export's graph)
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
-        if self.csa.dagger and not self.rule.is_constant and (choice.restored is not None or not probe_intent) and levels[-1] > 0:
+        if self.csa.dagger and not self.rule.is_constant and (lengthened or not probe_intent) and levels[-1] > 0:
             intent, probe = self.csa.intent(state, user_action), None  # the denoised action's own intent; a plain probe is not its output
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
             return self._at(state, user_action, levels[0], probe, intent)
@@ -243,9 +245,10 @@ class AdaptiveCSACopilot(Copilot):
         return 1 if self.rule.is_constant else 2
 
     def extra_calls(self, alpha: float) -> int:
-        """CSA-dagger's forward model: once per act, shared by the probe and the chosen level's call, and once more for
-        the restored action's intent when the rule restores (`restore_max` > 1); with `probe_intent` off, once (the
-        denoised action's intent: the probe is the plain student's)."""
+        """CSA-dagger's forward model, at most: once per act, shared by the probe and the chosen level's call, and once
+        more for the restored action's intent when the rule restores (`restore_max` > 1) and a row was lengthened (an act
+        that lengthens none runs it once); with `probe_intent` off, once (the denoised action's intent: the probe is the
+        plain student's)."""
         if not (self.csa.dagger and self.nfe(alpha) > 0):
             return 0
         return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1
