@@ -14,7 +14,7 @@ import torch
 from csa_lightning.copilots import COPILOT_NAMES, CSA_ADAPTIVE, CSA_DAGGER_ADAPTIVE, CSACopilot, canonical_copilot_name
 from csa_lightning.copilots.adaptive import (AdaptiveCSACopilot, alpha_levels, explained_by_restoration, level_alpha, noise_level,
                                             restore_magnitude, rule_alpha, sigma_to_alpha)
-from csa_lightning.copilots.adaptive_rule import ERROR_REFERENCE, GAIN, PROBE_ALPHA, AdaptiveRule
+from csa_lightning.copilots.adaptive_rule import ERROR_REFERENCE, GAIN, PLAIN_GAIN_MAX, PROBE_ALPHA, AdaptiveRule
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
 from csa_lightning.diffusion import edm
 from csa_lightning.envs import env_spec
@@ -384,6 +384,24 @@ def test_distillation_records_the_probes_error_on_the_experts_actions(tmp_path, 
         assert copilot.effective_gain == pytest.approx(GAIN * ERROR_REFERENCE / recorded["csa-adaptive"])
 
 
+def test_csa_adaptive_runs_at_most_plain_gain_max_and_the_dagger_variant_is_not_bounded(csa):
+    """A student of a quarter of the reference error would run 4x the gain: csa-adaptive stops at plain_gain_max (the
+    estimate read literally), CSA-dagger does not; 0 lifts the bound, and a gain below it is left as it is."""
+    e = ERROR_REFERENCE / 4
+    assert 4 * GAIN > PLAIN_GAIN_MAX == AdaptiveRule().plain_gain_max > GAIN
+    plain, dagger = (AdaptiveCSACopilot(csa[d], probe_error=e) for d in (False, True))
+    assert plain.effective_gain == PLAIN_GAIN_MAX and dagger.effective_gain == pytest.approx(4 * GAIN)
+    assert AdaptiveCSACopilot(csa[False], AdaptiveRule(plain_gain_max=0.0), probe_error=e).effective_gain == pytest.approx(4 * GAIN)
+    assert AdaptiveCSACopilot(csa[False], probe_error=ERROR_REFERENCE).effective_gain == pytest.approx(GAIN)  # below the bound
+    bounded = AdaptiveCSACopilot(csa[False], AdaptiveRule(error_reference=0.0, gain=PLAIN_GAIN_MAX))  # the same thresholds
+    s, a = batch(256, seed=6)
+    torch.testing.assert_close(plain.act(s, a, 1.0), bounded.act(s, a, 1.0))
+    assert torch.equal(plain.last_choice.alpha, bounded.last_choice.alpha) and plain.table()["effective_gain"] == PLAIN_GAIN_MAX
+    for bad in (-1.0, float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="plain_gain_max must be a finite number >= 0"):
+            AdaptiveRule(plain_gain_max=bad)
+
+
 def test_error_reference_scales_the_gain_to_the_students_probe_error(csa):
     """gain * error_reference / e: a student whose probe error is the reference runs the rule as it is, one with half
     of it runs twice the gain; without a probe error the copilot runs the gain unscaled and says what to do."""
@@ -499,9 +517,9 @@ def slowed_copies(copilot: AdaptiveCSACopilot, s: np.ndarray, factor: float, ite
 @pytest.mark.parametrize("dagger", [False, True])
 def test_an_explained_row_is_returned_as_restored_and_the_others_denoised_as_before(csa, dagger):
     # a large gain (the tiny student's actions are ~1e-3 long), so that the rule without it denoises the timid rows too
-    rule = AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0, restore_explained=0.5)
+    rule = AdaptiveRule(gain=1000.0, error_reference=0.0, plain_gain_max=0.0, restore_max=5.0, restore_explained=0.5)
     copilot = AdaptiveCSACopilot(csa[dagger], rule)
-    before = AdaptiveCSACopilot(csa[dagger], AdaptiveRule(gain=1000.0, error_reference=0.0, restore_max=5.0, restore_explained=0.0))
+    before = AdaptiveCSACopilot(csa[dagger], AdaptiveRule(gain=1000.0, error_reference=0.0, plain_gain_max=0.0, restore_max=5.0, restore_explained=0.0))
     s, a = batch(64, seed=8)
     rng = np.random.default_rng(9)  # half timid (with a little noise, which the rule without it would denoise), half random
     timid = slowed_copies(copilot, s[:32], 0.3)

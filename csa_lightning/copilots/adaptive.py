@@ -37,7 +37,9 @@ grid step is the public CSA code's 30-level evaluation grid. `AdaptiveRule.const
 (`csa.probe_error`, measured at each validation of distillation) is e runs gain * error_reference / e (`effective_gain`),
 i.e. sigma_hat is read in units of the student's own error. It is on in the method's rule (`ERROR_REFERENCE`), because a
 student's error is the task's scale of sigma_hat: a student that records none (distilled before its checkpoints kept it)
-runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule.
+runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule. csa-adaptive runs at most gain
+`plain_gain_max` (1: never a level above the noise it measures, since the plain student reads no intent and would put
+the state's mode in the pilot's place); CSA-dagger, which keeps a_u's intent, is not bounded (`PLAIN_GAIN_MAX`).
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action

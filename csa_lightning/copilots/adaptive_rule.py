@@ -80,6 +80,18 @@ RESTORE_EXPLAINED = 0.5
 # Again with restore_explained (2026-12-23): 0 lifts dagger charger slow from 6.3 to 84.3 % and costs lander slow -1.3
 # [-2.7, -0.3], so the method still keeps 1.
 PROBE_INTENT = True
+# csa-adaptive runs at most this effective gain (`effective_gain`; 0: no bound): the plain student reads no intent, so
+# assisting at a level above the noise it measures (gain > 1: the estimator read literally, the module's GAIN comment)
+# replaces the pilot's intent by the state's mode; CSA-dagger keeps a_u's intent and is not bounded. It binds where
+# error_reference scales the gain above 1 (the ManiSkill students: 1.16-1.71), never on the lander (0.47). Set to 1 (the
+# literal estimate) before the runs, as was the rule for adopting it: no csa-adaptive (task, pilot) cell significantly
+# worse at the paper's protocol (10 x 30 reported episodes, paired on the same episodes as the rule without it; README,
+# "csa-adaptive's gain, bounded", 2026-12-24). On the 12 cells it binds on (peg, charger, the longer-trained charger): the
+# longer-trained charger's noised +11.3 [+5.7, +17.0] and the charger's noisy +2.3 [+0.3, +4.3], the other 10 within
+# noise; action deviation lower in 9 cells, higher in 2 (laggy). The dagger variant did worse at gain 1 than at its
+# scaled gain 1.7 on the longer-trained charger (noised 60.7 against 74.0, laggy 20.7 against 26.0; unpaired runs of
+# 2026-12-22 and -23), so it stays unbounded. 0: the rule before 2026-12-24.
+PLAIN_GAIN_MAX = 1.0
 
 
 @dataclass(frozen=True)
@@ -100,6 +112,8 @@ class AdaptiveRule:
     restore_explained: float = RESTORE_EXPLAINED
     # CSA-dagger's probe under a_u's intent (True) or the plain student's probe (False, `PROBE_INTENT`); CSA ignores it
     probe_intent: bool = PROBE_INTENT
+    # the largest effective gain csa-adaptive runs (`PLAIN_GAIN_MAX`, `effective_gain`); 0: no bound; CSA-dagger ignores it
+    plain_gain_max: float = PLAIN_GAIN_MAX
 
     def __post_init__(self) -> None:
         if not isinstance(self.probe_intent, bool):  # the command line's probe_intent=0 / =1 arrive as numbers
@@ -125,6 +139,9 @@ class AdaptiveRule:
         if isinstance(self.restore_explained, bool) or not isinstance(self.restore_explained, (int, float)) or not (
                 0.0 <= self.restore_explained < 1.0):
             raise ValueError(f"AdaptiveRule.restore_explained must be a number in [0, 1) (0: off), got {self.restore_explained!r}")
+        if isinstance(self.plain_gain_max, bool) or not isinstance(self.plain_gain_max, (int, float)) or not (
+                math.isfinite(self.plain_gain_max) and self.plain_gain_max >= 0.0):
+            raise ValueError(f"AdaptiveRule.plain_gain_max must be a finite number >= 0 (0: no bound), got {self.plain_gain_max!r}")
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
@@ -179,16 +196,24 @@ class AdaptiveRule:
 
 
 def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> float:
-    """The gain a copilot runs: `rule.gain`, or with `error_reference` the gain scaled to this student's probe error.
-    A student that records no probe error runs `rule.gain` unscaled, with a warning that says how to scale it; a
-    recorded error that is not a finite positive number is an error."""
-    if rule.error_reference == 0.0 or rule.is_constant:
+    """The gain a copilot runs: `rule.gain`, or with `error_reference` the gain scaled to this student's probe error;
+    csa-adaptive's (`name`) at most `plain_gain_max`. A student that records no probe error runs `rule.gain` unscaled,
+    with a warning that says how to scale it; a recorded error that is not a finite positive number is an error."""
+    if rule.is_constant:
+        return rule.gain
+    gain = _scaled_gain(rule, probe_error, name)
+    return min(gain, rule.plain_gain_max) if name == CSA_ADAPTIVE and rule.plain_gain_max > 0 else gain
+
+
+def _scaled_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> float:
+    """`rule.gain`, times error_reference / probe_error where the rule scales it (`effective_gain`)."""
+    if rule.error_reference == 0.0:
         return rule.gain
     if probe_error is None:
         warnings.warn(f"{name}: this student records no probe error (csa.probe_error, measured at each validation of "
                       f"distillation; older checkpoints lack it), so the rule's gain {rule.gain} runs unscaled by error_reference "
                       f"{rule.error_reference}: re-distil the student or pass probe_error= to scale it, or set adaptive_rule "
-                      "error_reference=0 to silence this", UserWarning, stacklevel=3)
+                      "error_reference=0 to silence this", UserWarning, stacklevel=4)
         return rule.gain
     if not (math.isfinite(probe_error) and probe_error > 0):
         raise ValueError(f"{name}: the rule's error_reference needs a finite positive probe error (csa.probe_error), got "
@@ -213,5 +238,5 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
-__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PROBE_ALPHA", "PROBE_INTENT", "RESTORE_COS", "RESTORE_EXPLAINED",
+__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "RESTORE_COS", "RESTORE_EXPLAINED",
            "RESTORE_MAX", "AdaptiveRule", "effective_gain", "probe_error_at", "recorded_probe_error"]
