@@ -397,6 +397,11 @@ def test_csa_adaptive_runs_at_most_plain_gain_max_and_the_dagger_variant_is_not_
     s, a = batch(256, seed=6)
     torch.testing.assert_close(plain.act(s, a, 1.0), bounded.act(s, a, 1.0))
     assert torch.equal(plain.last_choice.alpha, bounded.last_choice.alpha) and plain.table()["effective_gain"] == PLAIN_GAIN_MAX
+    # probe_intent off: the dagger variant reads csa-adaptive's probe but denoises under the intent, so it keeps its gain
+    plain_probe = AdaptiveCSACopilot(csa[True], AdaptiveRule(probe_intent=False), probe_error=e)
+    unbounded = AdaptiveCSACopilot(csa[False], AdaptiveRule(plain_gain_max=0.0), probe_error=e)
+    plain_probe.act(s, a, 1.0), unbounded.act(s, a, 1.0)
+    assert torch.equal(plain_probe.last_choice.alpha, unbounded.last_choice.alpha)
     for bad in (-1.0, float("nan"), float("inf"), True):
         with pytest.raises(ValueError, match="plain_gain_max must be a finite number >= 0"):
             AdaptiveRule(plain_gain_max=bad)

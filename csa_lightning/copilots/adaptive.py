@@ -44,7 +44,7 @@ the state's mode in the pilot's place); CSA-dagger, which keeps a_u's intent, is
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
 when the rule lengthens a row, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
-alpha it picks csa-adaptive's, and the forward model runs once, for the denoised action). Rows whose level is 0 get
+alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised action). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
 """

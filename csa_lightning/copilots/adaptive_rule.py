@@ -69,7 +69,8 @@ RESTORE_MAX = 5.0
 # (csa-adaptive) and 0 to 6.3 % (dagger), charger laggy +1.7 (csa-adaptive), and the other 21 cells moved within noise.
 RESTORE_EXPLAINED = 0.5
 # CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
-# one csa-adaptive runs, so that both variants choose the same alpha and differ only in the call at the chosen level). The
+# one csa-adaptive runs, so that both variants choose the same alpha, but for csa-adaptive's `PLAIN_GAIN_MAX`, and differ
+# only in the call at the chosen level). The
 # intent of a flawed action is flawed: on the charger's slow pilot (30 traced episodes, report seed 0, the table's
 # student) the dagger probe of a slowed action points away from it (median cosine 0.55, 18 % of steps restored, the
 # gripper flipped on 22 % of steps, 0 % success), where the plain probe is aligned with it (median cosine 0.995, 99 %
