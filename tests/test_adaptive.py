@@ -145,7 +145,7 @@ def test_a_given_intent_is_the_intent_the_call_would_compute(ckpts, scripted):
 
 
 @pytest.mark.parametrize("rule, intents", [(AdaptiveRule(restore_max=1.0), 1), (AdaptiveRule(), 2), (AdaptiveRule(probe_intent=False), 1),
-                                           (AdaptiveRule(restore_max=1.0, probe_intent=False), 1)])
+                                           (AdaptiveRule(restore_max=1.0, probe_intent=False), 1), (AdaptiveRule(probe_lengthen=True), 2)])
 def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, monkeypatch, rule, intents):
     """Once for the probe and the chosen level's call; once more, for the restored action, when the rule restores."""
     inner = csa[True].with_dagger(True)
@@ -205,6 +205,7 @@ def test_an_act_that_lengthens_no_row_runs_the_forward_model_once(csa, monkeypat
     ({"restore_cos": 0.0}, "restore_cos must be a number in"),
     ({"probe_intent": 0.5}, "probe_intent must be 0 or 1"),
     ({"probe_intent": "no"}, "probe_intent must be 0 or 1"),
+    ({"probe_lengthen": 2}, "probe_lengthen must be 0 or 1"),
 ])
 def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -567,6 +568,45 @@ def test_without_the_probes_intent_the_dagger_variant_picks_csa_adaptives_alpha(
     with_intent.act(s, a, 1.0)
     assert not torch.equal(with_intent.last_choice.probe, mine.probe)  # the method's rule: the probe reads a_u's intent
     assert AdaptiveRule.from_settings(AdaptiveRule.parse_overrides("probe_intent=0")).probe_intent is False
+
+
+def test_the_lengthened_probe_reads_the_intent_of_a_u_lengthened_and_the_output_its_own(csa, monkeypatch):
+    """probe_lengthen: the probe is CSA-dagger under the intent of clamp(restore_max * a_u) to the data's range; every
+    row's output is still CSA-dagger at its alpha on the (restored) action under that action's own intent, the forward
+    model runs twice per act even when no row is lengthened, and the constant is a no-op without a_u's intent or
+    without restoration."""
+    rule = AdaptiveRule(probe_lengthen=True)
+    copilot = AdaptiveCSACopilot(csa[True], rule)
+    s, a = batch(48, seed=8, scale=0.5)
+    out = copilot.act(s, a, 1.0)
+    choice = copilot.last_choice
+    st, at = torch.from_numpy(s), torch.from_numpy(a)
+    n = csa[True].normalizer
+    lengthened = torch.maximum(torch.minimum(at * rule.restore_max, n.action_max), n.action_min)
+    assert torch.equal(copilot.probe_intent_action(at), lengthened) and not torch.equal(lengthened, at)
+    expected_probe = csa[True].act_given_intent(st, at, rule.probe_alpha, csa[True].intent(st, lengthened))
+    assert torch.equal(choice.probe, expected_probe) and len(torch.unique(choice.alpha)) > 1
+    method = AdaptiveCSACopilot(csa[True], AdaptiveRule())
+    method.act(s, a, 1.0)
+    assert not torch.equal(method.last_choice.probe, choice.probe)  # the method's probe reads a_u's own intent
+    denoised = a if choice.restored is None else choice.restored.numpy()
+    for i, alpha in enumerate(choice.alpha.tolist()):
+        np.testing.assert_allclose(out[i], csa[True].act(s[i], denoised[i], alpha), atol=1e-6, err_msg=f"row {i}")
+    assert ((choice.alpha >= 0) & (choice.alpha <= 1)).all()
+    np.testing.assert_array_equal(copilot.act(s, a, 1.0), out)  # deterministic
+    calls = {"intent": 0}
+    intent = csa[True].intent
+    monkeypatch.setattr(csa[True], "intent", lambda *x: calls.__setitem__("intent", calls["intent"] + 1) or intent(*x))
+    kept = ((choice.restored == at).all(-1) & (choice.alpha > 0)).nonzero()[0, 0]  # a row neither lengthened nor left as is
+    copilot.act(s[kept:kept + 1], a[kept:kept + 1], 1.0)
+    assert calls["intent"] == 2 and copilot.extra_calls(1.0) == 2
+    monkeypatch.undo()
+    for off in ({"probe_intent": False}, {"restore_max": 1.0}):  # no probe under a_u's intent, or nothing to lengthen it by
+        with_it, without = (AdaptiveCSACopilot(csa[True], AdaptiveRule(**off, probe_lengthen=flag)) for flag in (True, False))
+        assert not AdaptiveRule(**off, probe_lengthen=True).lengthens_probe
+        np.testing.assert_array_equal(with_it.act(s, a, 1.0), without.act(s, a, 1.0))
+    assert AdaptiveCSACopilot(csa[False], rule).act(s, a, 1.0).tolist() == AdaptiveCSACopilot(csa[False]).act(s, a, 1.0).tolist()
+    assert AdaptiveRule.from_settings(AdaptiveRule.parse_overrides("probe_lengthen=1")).probe_lengthen is True
 
 
 def test_the_rule_parses_and_checks_without_torch():

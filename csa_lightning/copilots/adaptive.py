@@ -44,7 +44,9 @@ the state's mode in the pilot's place); CSA-dagger, which keeps a_u's intent, is
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
 when the rule lengthens a row, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
-alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised action). Rows whose level is 0 get
+alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised action;
+with `AdaptiveRule.probe_lengthen` on, its probe reads the intent of a_u lengthened restore_max times, and the forward model
+runs twice, the chosen level's call reading the intent of the action it denoises). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
 """
@@ -198,9 +200,12 @@ class AdaptiveCSACopilot(Copilot):
         return AlphaChoice(alpha, sigma_hat, probe, restored)
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
-        # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call
+        # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call (the lengthened
+        # probe's intent is another action's: the chosen level's call then reads its own, `probe_lengthen`)
         probe_intent = self._probe_csa.dagger and not self.rule.is_constant
-        intent = self.csa.intent(state, user_action) if probe_intent else None
+        lengthened_probe = probe_intent and self.rule.lengthens_probe
+        probed = self.probe_intent_action(user_action) if lengthened_probe else user_action
+        intent = self.csa.intent(state, probed) if probe_intent else None
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
         # no row lengthened (the usual batch of a pilot that is not slow): a_u is what CSA denoises, its intent and probe stand
@@ -208,7 +213,7 @@ class AdaptiveCSACopilot(Copilot):
         if lengthened:  # CSA denoises the restored action; the probe (of a_u) is not its output, and
             user_action, probe = choice.restored, None  # CSA-dagger reads the restored action's intent (as the export's graph)
         levels = alphas.tolist() if alphas.shape[0] == 1 else torch.unique(alphas).tolist()  # sorted: same calls, same order
-        if self.csa.dagger and not self.rule.is_constant and (lengthened or not probe_intent) and levels[-1] > 0:
+        if self.csa.dagger and not self.rule.is_constant and (lengthened or lengthened_probe or not probe_intent) and levels[-1] > 0:
             intent, probe = self.csa.intent(state, user_action), None  # the denoised action's own intent; a plain probe is not its output
         if len(levels) == 1:  # batch 1, or every row at one level: one call, no scatter
             return self._at(state, user_action, levels[0], probe, intent)
@@ -218,6 +223,12 @@ class AdaptiveCSACopilot(Copilot):
             out[rows] = self._at(state[rows], user_action[rows], level, probe[rows] if probe is not None else None,
                                  intent[rows] if intent is not None else None)
         return out
+
+    def probe_intent_action(self, user_action: Tensor) -> Tensor:
+        """The action whose intent CSA-dagger's lengthened probe reads (`AdaptiveRule.probe_lengthen`): a_u times
+        restore_max, within the data's action range (the bounds restoration lengthens within)."""
+        n = self.csa.normalizer
+        return torch.maximum(torch.minimum(user_action * self.rule.restore_max, n.action_max), n.action_min)
 
     def _at(self, state: Tensor, user_action: Tensor, alpha: float, probe: Tensor | None, intent: Tensor | None) -> Tensor:
         """CSA at one alpha; alpha 0 is a copy of a_u (as `Copilot.act`: never the caller's own array), the probe level
@@ -249,8 +260,8 @@ class AdaptiveCSACopilot(Copilot):
     def extra_calls(self, alpha: float) -> int:
         """CSA-dagger's forward model, at most: once per act, shared by the probe and the chosen level's call, and once
         more for the restored action's intent when the rule restores (`restore_max` > 1) and a row was lengthened (an act
-        that lengthens none runs it once); with `probe_intent` off, once (the denoised action's intent: the probe is the
-        plain student's)."""
+        that lengthens none runs it once, but for a lengthened probe's, `probe_lengthen`: twice); with `probe_intent` off,
+        once (the denoised action's intent: the probe is the plain student's)."""
         if not (self.csa.dagger and self.nfe(alpha) > 0):
             return 0
         return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1

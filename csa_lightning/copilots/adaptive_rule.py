@@ -93,6 +93,16 @@ PROBE_INTENT = True
 # scaled gain 1.7 on the longer-trained charger (noised 60.7 against 74.0, laggy 20.7 against 26.0; unpaired runs of
 # 2026-12-22 and -23), so it stays unbounded. 0: the rule before 2026-12-24.
 PLAIN_GAIN_MAX = 1.0
+# CSA-dagger's probe (with `PROBE_INTENT` on) reads the intent of a_u lengthened RESTORE_MAX times, within the data's action
+# range (`AdaptiveCSACopilot.probe_intent_action`), not a_u's own: a slowed action's intent is itself slowed, so the probe
+# under it falls short of the expert (the restored gripper command 0.6-0.9 where the expert's is 1.0, 4 traced episodes of
+# the longer-trained charger's slow pilot) and restoration never reaches it. The lengthened action points where a_u points
+# at a length no slowed action of our configs falls short of (RESTORE_MAX's comment). The call at the chosen level still
+# reads the intent of the action it denoises. On the 2 x 30 selection episodes: dagger charger slow 0 to 96.7 %, the
+# longer-trained charger's 3.3 to 96.7 %; at the paper's protocol on those two cells (10 x 30 reported episodes, paired):
+# 5.7 to 99.7 % and 3.3 to 99.3 % (README, "A study for the dagger variant's slow pilot", 2026-12-24). False: the
+# method's rule until then. Costs a second forward-model call per act (the probe's intent is not the output's).
+PROBE_LENGTHEN = False
 
 
 @dataclass(frozen=True)
@@ -115,12 +125,17 @@ class AdaptiveRule:
     probe_intent: bool = PROBE_INTENT
     # the largest effective gain csa-adaptive runs (`PLAIN_GAIN_MAX`, `effective_gain`); 0: no bound; CSA-dagger ignores it
     plain_gain_max: float = PLAIN_GAIN_MAX
+    # CSA-dagger's probe under the intent of a_u lengthened restore_max times (`PROBE_LENGTHEN`); off with probe_intent
+    # or restore_max 1; CSA ignores it
+    probe_lengthen: bool = PROBE_LENGTHEN
 
     def __post_init__(self) -> None:
-        if not isinstance(self.probe_intent, bool):  # the command line's probe_intent=0 / =1 arrive as numbers
-            if not (isinstance(self.probe_intent, (int, float)) and self.probe_intent in (0, 1)):
-                raise ValueError(f"AdaptiveRule.probe_intent must be 0 or 1 (false / true), got {self.probe_intent!r}")
-            object.__setattr__(self, "probe_intent", bool(self.probe_intent))
+        for name in ("probe_intent", "probe_lengthen"):
+            value = getattr(self, name)
+            if not isinstance(value, bool):  # the command line's probe_intent=0 / =1 arrive as numbers
+                if not (isinstance(value, (int, float)) and value in (0, 1)):
+                    raise ValueError(f"AdaptiveRule.{name} must be 0 or 1 (false / true), got {value!r}")
+                object.__setattr__(self, name, bool(value))
         for name in ("probe_alpha", "alpha_min", "alpha_max"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
@@ -194,6 +209,11 @@ class AdaptiveRule:
     def is_constant(self) -> bool:
         return self.alpha_min == self.alpha_max
 
+    @property
+    def lengthens_probe(self) -> bool:
+        """Whether a CSA-dagger probe reads the intent of a_u lengthened restore_max times (`PROBE_LENGTHEN`): only under
+        a_u's intent (probe_intent), with restoration on (restore_max > 1) and a probe to make (not constant)."""
+        return self.probe_lengthen and self.probe_intent and self.restore_max > 1.0 and not self.is_constant
 
 
 def effective_gain(rule: AdaptiveRule, probe_error: float | None, name: str) -> float:
@@ -239,5 +259,5 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
-__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "RESTORE_COS", "RESTORE_EXPLAINED",
+__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "RESTORE_COS", "RESTORE_EXPLAINED",
            "RESTORE_MAX", "AdaptiveRule", "effective_gain", "probe_error_at", "recorded_probe_error"]

@@ -24,7 +24,9 @@ its constants as `evaluate` does) exports the same sigma-input graph plus the ru
 the action scale), which `OnnxCopilot` applies in numpy (`csa_lightning.runtime.adaptive`): the probe call,
 then one call per chosen level, the `alpha` of `act` being the cap, as in torch. For csa-dagger-adaptive with the
 plain probe (`--adaptive_rule probe_intent=0`) the graph has a fourth input, intent_gate [1] (`FoldedCSA.step_gated`:
-1 CSA-dagger, 0 the plain student), so that one graph serves both calls; it computes the forward model in both.
+1 CSA-dagger, 0 the plain student), so that one graph serves both calls; it computes the forward model in both. With the
+lengthened probe (`--adaptive_rule probe_lengthen=1`) the fourth input is intent_action [B, A], the action whose intent
+CSA-dagger reads (`IntentOf`: user_action for its calls at the chosen level, user_action lengthened for the probe).
 
 Metadata (ONNX metadata_props, keys `csa.*`, JSON values): format, copilot name, state / action dims,
 action bounds (null: unbounded), the normaliser statistics (the data's range), the sigma schedule,
@@ -58,7 +60,7 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_er
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
 from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
-from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, INTENT_GATE, METADATA_PREFIX
+from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, INTENT_ACTION, INTENT_GATE, METADATA_PREFIX
 from csa_lightning.versions import library_versions
 
 FORMATS = ("onnx",)
@@ -132,33 +134,55 @@ class FixedAlpha(torch.nn.Module):
         return self.folded.step(state, user_action, *(getattr(self, f"constant_{i}") for i in range(self.count)))
 
 
-class Gated(torch.nn.Module):
-    """`FoldedCSA.step_gated` with its sigma's constants: (state, user_action, sigma, intent_gate) -> action (CSA-dagger)."""
+class _DaggerProbeGraph(torch.nn.Module):
+    """A CSA-dagger graph with a fourth input for the adaptive rule's probe (`probe_input`)."""
 
     def __init__(self, copilot: CSACopilot) -> None:
         super().__init__()
         if not copilot.dagger:
-            raise ValueError("only a CSA-dagger graph has an intent to gate")
+            raise ValueError("only a CSA-dagger graph reads an intent (to gate, or from another action)")
         self.folded = copilot.folded()
+
+
+class Gated(_DaggerProbeGraph):
+    """`FoldedCSA.step_gated` with its sigma's constants: (state, user_action, sigma, intent_gate) -> action (CSA-dagger)."""
 
     def forward(self, state: torch.Tensor, user_action: torch.Tensor, sigma: torch.Tensor, intent_gate: torch.Tensor) -> torch.Tensor:
         return self.folded.step_gated(state, user_action, intent_gate, *self.folded.constants(sigma))
 
 
-def to_onnx(copilot: CSACopilot, opset: int | None = None, alpha: float | None = None, gated: bool = False) -> Any:
-    """`FoldedCSA.forward` (sigma an input), with `gated` `Gated` (CSA-dagger's, intent_gate an input too) or, with
-    `alpha`, `FixedAlpha` as an onnx.ModelProto with a dynamic batch dimension."""
+class IntentOf(_DaggerProbeGraph):
+    """`FoldedCSA.step_given` under the intent of another action, with its sigma's constants:
+    (state, user_action, sigma, intent_action) -> action (CSA-dagger; intent_action = user_action is `FoldedCSA.forward`)."""
+
+    def forward(self, state: torch.Tensor, user_action: torch.Tensor, sigma: torch.Tensor, intent_action: torch.Tensor) -> torch.Tensor:
+        return self.folded.step_given(state, user_action, self.folded.intent(state, intent_action), *self.folded.constants(sigma))
+
+
+def probe_input(copilot: CSACopilot, rule: AdaptiveRule | None) -> str | None:
+    """The graph's fourth input an adaptive CSA-dagger rule needs for its probe: intent_gate (the plain probe,
+    `probe_intent` off), intent_action (the lengthened probe, `probe_lengthen`), or None (three inputs)."""
+    if rule is None or not copilot.dagger:
+        return None
+    return INTENT_GATE if not rule.probe_intent else INTENT_ACTION if rule.lengthens_probe else None
+
+
+def to_onnx(copilot: CSACopilot, opset: int | None = None, alpha: float | None = None, probe: str | None = None) -> Any:
+    """`FoldedCSA.forward` (sigma an input), with `probe` (`probe_input`) `Gated` or `IntentOf` (CSA-dagger's, a fourth
+    input) or, with `alpha`, `FixedAlpha` as an onnx.ModelProto with a dynamic batch dimension."""
     state = torch.zeros(EXPORT_BATCH, copilot.state_dim)
     action = torch.zeros(EXPORT_BATCH, copilot.action_dim)
     batch = torch.export.Dim("batch")
     sigma = torch.full((1,), copilot.sigma(0.5))
-    if gated:
+    if probe == INTENT_GATE:
         module, args, names = Gated(copilot).eval(), (state, action, sigma, torch.ones(1)), (*INPUT_NAMES, INTENT_GATE)
+    elif probe == INTENT_ACTION:
+        module, args, names = IntentOf(copilot).eval(), (state, action, sigma, action.clone()), (*INPUT_NAMES, INTENT_ACTION)
     elif alpha is None:
         module, args, names = copilot.folded(), (state, action, sigma), INPUT_NAMES
     else:
         module, args, names = FixedAlpha(copilot, alpha).eval(), (state, action), INPUT_NAMES[:2]
-    dynamic = {"state": {0: batch}, "user_action": {0: batch}, "sigma": None, INTENT_GATE: None}
+    dynamic = {"state": {0: batch}, "user_action": {0: batch}, "sigma": None, INTENT_GATE: None, INTENT_ACTION: {0: batch}}
     exporter_log = logging.getLogger("torch.onnx")
     level = exporter_log.level
     exporter_log.setLevel(logging.ERROR)  # notes on optional ops (torchvision) are not the user's concern
@@ -184,24 +208,35 @@ def _check_session(model_bytes: bytes) -> Any:
 
 
 def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Sequence[float]], atol: float,
-                 alpha: float | None = None, samples: int = CHECK_SAMPLES, gated: bool = False) -> dict[str, Any]:
+                 alpha: float | None = None, samples: int = CHECK_SAMPLES, probe: str | None = None) -> dict[str, Any]:
     """max |onnx - torch eager| per alpha (CHECK_ALPHAS, or the one fixed `alpha`) on `samples` inputs from
-    the data's range (a `gated` graph: at intent_gate 1 against CSA-dagger, at 0 against its plain student, keys
-    "<alpha> plain"); ValueError above `atol`."""
+    the data's range (`probe` `probe_input`'s: an intent_gate graph at 1 against CSA-dagger and at 0 against its plain
+    student, keys "<alpha> plain"; an intent_action graph at user_action and at other actions against CSA-dagger under
+    their intent, keys "<alpha> other intent"); ValueError above `atol`."""
     session = _check_session(model_bytes)
     state, action = sample_inputs(stats, samples, seed=12)
+    other = sample_inputs(stats, samples, seed=14)[1]
+    plain = copilot.with_dagger(False) if probe == INTENT_GATE else None
+
+    def under_other_intent(a: float) -> np.ndarray:
+        s, u, o = (torch.from_numpy(x) for x in (state, action, other))
+        with torch.no_grad():
+            return copilot.act_given_intent(s, u, a, copilot.intent(s, o)).numpy()
+
+    references = {INTENT_GATE: (("", {INTENT_GATE: np.ones(1, np.float32)}, copilot.act),
+                                (" plain", {INTENT_GATE: np.zeros(1, np.float32)}, plain.act if plain else None)),
+                  INTENT_ACTION: (("", {INTENT_ACTION: action}, copilot.act),
+                                  (" other intent", {INTENT_ACTION: other}, lambda s, u, a: under_other_intent(a))),
+                  None: (("", {}, copilot.act),)}[probe]
     errors = {}
-    references = ((1.0, copilot), (0.0, copilot.with_dagger(False))) if gated else ((None, copilot),)
     for a in CHECK_ALPHAS if alpha is None else (alpha,):
-        for gate, reference_copilot in references:
-            reference = reference_copilot.act(state, action, a)
-            feeds = {"state": state, "user_action": action}
+        for suffix, extra, reference_act in references:
+            reference = reference_act(state, action, a)
+            feeds = {"state": state, "user_action": action, **extra}
             if alpha is None:
                 feeds["sigma"] = np.array([copilot.sigma(a)], np.float32)
-            if gate is not None:
-                feeds[INTENT_GATE] = np.array([gate], np.float32)
             out = session.run(list(OUTPUT_NAMES), feeds)[0]
-            errors[f"{a:.6g}" + (" plain" if gate == 0.0 else "")] = float(np.abs(out - reference).max())
+            errors[f"{a:.6g}" + suffix] = float(np.abs(out - reference).max())
     worst = max(errors.values())
     if not worst <= atol:
         raise ValueError(f"the exported graph differs from the torch copilot by {worst:.3g} > atol {atol:g} (per alpha: {errors}); not written")
@@ -210,20 +245,26 @@ def check_export(model_bytes: bytes, copilot: CSACopilot, stats: Mapping[str, Se
 
 
 def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float, samples: int = CHECK_SAMPLES,
-                   gated: bool = False) -> dict[str, Any]:
+                   probe: str | None = None) -> dict[str, Any]:
     """The runtime's adaptive rule over the exported graph against the torch adaptive copilot (eager), per cap
     (ADAPTIVE_CHECK_CAPS) on `samples` inputs from the data's range: the rows' chosen alphas must agree (but for
     at most MAX_LEVEL_DISAGREEMENT of rows at a bucket's edge) and, where they do, the actions to `atol`."""
     session = _check_session(model_bytes)
     csa = adaptive.csa
 
-    def call(state: np.ndarray, user_action: np.ndarray, alpha: float, gate: float = 1.0) -> np.ndarray:
-        feeds = {"state": state, "user_action": user_action, "sigma": np.array([csa.sigma(alpha)], np.float32)}
-        return session.run(list(OUTPUT_NAMES), {**feeds, INTENT_GATE: np.array([gate], np.float32)} if gated else feeds)[0]
-
-    probe_call = (lambda s, a, alpha: call(s, a, alpha, 0.0)) if gated else None
-
     table = AdaptiveTable.from_metadata(json.loads(_json(adaptive.table())), adaptive.action_dim)  # as the file will hold it
+
+    def call(state: np.ndarray, user_action: np.ndarray, alpha: float, gate: float = 1.0, intent_action: np.ndarray | None = None) -> np.ndarray:
+        feeds = {"state": state, "user_action": user_action, "sigma": np.array([csa.sigma(alpha)], np.float32)}
+        if probe == INTENT_GATE:
+            feeds[INTENT_GATE] = np.array([gate], np.float32)
+        elif probe == INTENT_ACTION:
+            feeds[INTENT_ACTION] = user_action if intent_action is None else intent_action
+        return session.run(list(OUTPUT_NAMES), feeds)[0]
+
+    probe_call = {INTENT_GATE: lambda s, a, alpha: call(s, a, alpha, 0.0),
+                  INTENT_ACTION: lambda s, a, alpha: call(s, a, alpha, intent_action=table.probe_intent_action(a))}.get(probe)
+
     state, action = sample_inputs(csa.normalizer.stats(), samples, seed=13)
     errors, disagree = {}, {}
     for cap in ADAPTIVE_CHECK_CAPS:
@@ -242,7 +283,7 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
 
 
 def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], checkpoint: Mapping[str, Any] | None = None,
-                    checkpoint_path: str | None = None, alpha: float | None = None, gated: bool = False) -> dict[str, Any]:
+                    checkpoint_path: str | None = None, alpha: float | None = None, probe: str | None = None) -> dict[str, Any]:
     """What goes into metadata_props (keys get the `csa.` prefix, values are JSON); the checkpoint
     fields are null for a copilot built in memory (bench/latency.py)."""
     n = copilot.normalizer
@@ -267,7 +308,10 @@ def export_metadata(copilot: CSACopilot, opset: int, check: Mapping[str, Any], c
             **({"sigma": "float32 [1]: alpha_to_sigma(alpha); alpha = 0 is the identity and must not reach the graph "
                          "(the runtime returns user_action)"} if alpha is None else {}),
             **({INTENT_GATE: "float32 [1]: 1 CSA-dagger, 0 the plain student (the adaptive rule's probe, probe_intent off)"}
-               if gated else {}),
+               if probe == INTENT_GATE else {}),
+            **({INTENT_ACTION: "float32 [batch, action_dim], raw units: the action whose intent CSA-dagger reads (user_action; "
+                               "the adaptive rule's probe: user_action lengthened restore_max times, probe_lengthen)"}
+               if probe == INTENT_ACTION else {}),
         },
         "outputs": {"action": "float32 [batch, action_dim], clipped to [action_low, action_high]"},
         "config_sha256": config_sha256(checkpoint) if checkpoint is not None else None,
@@ -291,21 +335,21 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
         raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
     if alpha is not None and rule is not None:
         raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
-    gated = rule is not None and copilot.dagger and not rule.probe_intent  # one graph, the plain probe and CSA-dagger
-    model = to_onnx(copilot, opset, alpha, gated)
-    check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha, gated=gated)
+    probe = probe_input(copilot, rule)  # one graph for the probe and the CSA-dagger calls
+    model = to_onnx(copilot, opset, alpha, probe)
+    check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha, probe=probe)
     adaptive = AdaptiveCSACopilot(copilot, rule, probe_error) if rule is not None else None
     if adaptive is not None:
-        check = {**check, "adaptive": check_adaptive(model.SerializeToString(), adaptive, atol, gated=gated)}
+        check = {**check, "adaptive": check_adaptive(model.SerializeToString(), adaptive, atol, probe=probe)}
     version = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), opset)
-    meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha, gated)
+    meta = export_metadata(copilot, int(version) if version is not None else -1, check, checkpoint, checkpoint_path, alpha, probe)
     if adaptive is not None:
         meta.update(format=ADAPTIVE_FORMAT, copilot=adaptive.name, adaptive=adaptive.table())
     del model.metadata_props[:]
     for key, value in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = METADATA_PREFIX + key, _json(value)
-    inputs = f"state, user_action, sigma{', ' + INTENT_GATE if gated else ''}" if alpha is None else f"state, user_action; alpha = {alpha:g}"
+    inputs = f"state, user_action, sigma{', ' + probe if probe else ''}" if alpha is None else f"state, user_action; alpha = {alpha:g}"
     model.doc_string = f"csa_lightning {meta['copilot']} copilot: ({inputs}) -> action; see metadata csa.*"
     onnx.checker.check_model(model)
     atomic_write_bytes(out, model.SerializeToString())

@@ -48,6 +48,17 @@ class AdaptiveTable:
         return not bool(self.rule.get("probe_intent", True))
 
     @property
+    def lengthened_probe(self) -> bool:
+        """Whether a CSA-dagger graph's probe reads the intent of a_u lengthened restore_max times
+        (`AdaptiveRule.lengthens_probe`; exports before it have no such constant and probe under a_u's own)."""
+        rule = self.rule
+        return (bool(rule.get("probe_lengthen", False)) and not self.plain_probe and self.restores and not self.constant)
+
+    def probe_intent_action(self, user_action: np.ndarray) -> np.ndarray:
+        """The action whose intent the lengthened probe reads (`AdaptiveCSACopilot.probe_intent_action`, in float32)."""
+        return np.maximum(np.minimum(user_action * np.float32(self.rule["restore_max"]), self.action_max), self.action_min)
+
+    @property
     def constant(self) -> bool:
         """The rule's constant form (alpha_min == alpha_max): no probe, every row at min(that alpha, cap)."""
         return self.rule.get("alpha_min") == self.rule.get("alpha_max")
@@ -102,7 +113,8 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
                  probe_call: GraphCall | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(action [B, A], alpha [B]) for validated float32 inputs: the probe call (none for a constant rule), then one
     call per distinct level; the result never shares memory with `user_action` (level 0 returns a copy).
-    `probe_call`: the graph the probe runs when it is not `call` (CSA-dagger's plain probe, `AdaptiveTable.plain_probe`)."""
+    `probe_call`: the graph call the probe runs when it is not `call` (CSA-dagger's plain probe, `AdaptiveTable.plain_probe`,
+    or its lengthened one, `AdaptiveTable.lengthened_probe`)."""
     if table.constant:
         probe, alpha = None, np.full(user_action.shape[0], min(float(table.levels[0]), cap))
     else:
@@ -112,7 +124,7 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
             alpha, probe = table.choose(user_action, probe, cap, original), None
         else:
             alpha = table.choose(user_action, probe, cap)
-        if probe_call is not None:  # another graph's output: never a level's
+        if probe_call is not None:  # another call's output (another student, another intent): never a level's
             probe = None
 
     def at(level: float, rows: np.ndarray | slice) -> np.ndarray:

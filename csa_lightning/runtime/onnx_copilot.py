@@ -29,6 +29,8 @@ FORMAT = 1  # csa.format written by csa_lightning.deploy.export for a fixed-alph
 ADAPTIVE_FORMAT = 2
 READABLE_FORMATS = (FORMAT, ADAPTIVE_FORMAT)
 INTENT_GATE = "intent_gate"  # the 4th input of a plain-probe csa-dagger-adaptive graph (`FoldedCSA.step_gated`)
+# the 4th input of a lengthened-probe csa-dagger-adaptive graph: the action whose intent CSA-dagger reads (`AdaptiveRule.probe_lengthen`)
+INTENT_ACTION = "intent_action"
 DEFAULT_THREADS = 1  # batch-1 control: a thread pool costs more than it saves on a 256-wide MLP (bench/latency.py)
 
 
@@ -99,9 +101,15 @@ class OnnxCopilot:
         # csa-dagger-adaptive with the plain probe (`AdaptiveRule.probe_intent` off): its graph takes intent_gate [1] (1: CSA-dagger,
         # 0: the plain student, `FoldedCSA.step_gated`)
         self.gated = self.adaptive is not None and self.dagger and self.adaptive.plain_probe
-        if self.gated and INTENT_GATE not in {i.name for i in self.session.get_inputs()}:
-            raise ValueError(f"{self.path!r} has a plain-probe adaptive rule but no {INTENT_GATE} input: re-export it with `export --adaptive`")
-        self._probe_call = (lambda s, a, level: self.call(s, a, level, intent_gate=0.0)) if self.gated else None
+        # with the lengthened probe (`AdaptiveRule.probe_lengthen`): intent_action [B, A], the action whose intent it reads
+        self.lengthened = self.adaptive is not None and self.dagger and self.adaptive.lengthened_probe
+        graph_inputs = {i.name for i in self.session.get_inputs()}
+        for needed, name, what in ((self.gated, INTENT_GATE, "plain-probe"), (self.lengthened, INTENT_ACTION, "lengthened-probe")):
+            if needed and name not in graph_inputs:
+                raise ValueError(f"{self.path!r} has a {what} adaptive rule but no {name} input: re-export it with `export --adaptive`")
+        self._probe_call = ((lambda s, a, level: self.call(s, a, level, intent_gate=0.0)) if self.gated else
+                            (lambda s, a, level: self.call(s, a, level, intent_action=self.adaptive.probe_intent_action(a)))
+                            if self.lengthened else None)
         self._lock = threading.Lock()
         self._binding = self._bind_batch_one() if io_binding else None
 
@@ -111,10 +119,11 @@ class OnnxCopilot:
         self._action_buf = np.zeros((1, self.action_dim), np.float32)
         self._sigma_buf = np.ones(1, np.float32)
         self._gate_buf = np.ones(1, np.float32)
+        self._intent_buf = np.zeros((1, self.action_dim), np.float32)
         self._out_buf = np.zeros((1, self.action_dim), np.float32)
         binding = self.session.io_binding()
         inputs = [("state", self._state_buf), ("user_action", self._action_buf), ("sigma", self._sigma_buf)]
-        inputs += [(INTENT_GATE, self._gate_buf)] if self.gated else []
+        inputs += [(INTENT_GATE, self._gate_buf)] if self.gated else [(INTENT_ACTION, self._intent_buf)] if self.lengthened else []
         for name, buf in inputs[: 2 if self.fixed_alpha is not None else len(inputs)]:
             binding.bind_cpu_input(name, buf)
         binding.bind_output("action", "cpu", 0, np.float32, list(self._out_buf.shape), self._out_buf.ctypes.data)
@@ -135,9 +144,11 @@ class OnnxCopilot:
         out, self.last_alpha = adaptive_act(self.call, self.adaptive, state, user_action, alpha, self._probe_call)
         return out
 
-    def call(self, state: np.ndarray, user_action: np.ndarray, alpha: float, intent_gate: float = 1.0) -> np.ndarray:
+    def call(self, state: np.ndarray, user_action: np.ndarray, alpha: float, intent_gate: float = 1.0,
+             intent_action: np.ndarray | None = None) -> np.ndarray:
         """One graph call at `alpha` (> 0) on validated float32 [B, S], [B, A]; `intent_gate` 0 runs a gated graph's
-        plain student (`gated`)."""
+        plain student (`gated`); `intent_action` [B, A]: the action whose intent a `lengthened` graph reads (default:
+        `user_action`, CSA-dagger)."""
         fixed = self.fixed_alpha is not None
         if fixed and not math.isclose(alpha, self.fixed_alpha, rel_tol=1e-6):
             raise ValueError(
@@ -151,6 +162,8 @@ class OnnxCopilot:
                 self._action_buf[...] = user_action
                 self._sigma_buf[0] = sigma
                 self._gate_buf[0] = intent_gate
+                if self.lengthened:
+                    self._intent_buf[...] = user_action if intent_action is None else intent_action
                 self.session.run_with_iobinding(self._binding)
                 return self._out_buf.copy()
         feeds = {"state": state, "user_action": user_action}
@@ -158,6 +171,8 @@ class OnnxCopilot:
             feeds["sigma"] = np.array([sigma], np.float32)
         if self.gated:
             feeds[INTENT_GATE] = np.array([intent_gate], np.float32)
+        if self.lengthened:
+            feeds[INTENT_ACTION] = user_action if intent_action is None else intent_action
         return self.session.run(("action",), feeds)[0]
 
     def nfe(self, alpha: float) -> int:
