@@ -100,8 +100,12 @@ PLAIN_GAIN_MAX = 1.0
 # at a length no slowed action of our configs falls short of (RESTORE_MAX's comment). The call at the chosen level still
 # reads the intent of the action it denoises. On the 2 x 30 selection episodes: dagger charger slow 0 to 96.7 %, the
 # longer-trained charger's 3.3 to 96.7 %; at the paper's protocol on those two cells (10 x 30 reported episodes, paired):
-# 5.7 to 99.7 % and 3.3 to 99.3 % (README, "A study for the dagger variant's slow pilot", 2026-12-24). False: the
-# method's rule until then. Costs a second forward-model call per act (the probe's intent is not the output's).
+# 5.7 to 99.7 % and 3.3 to 99.3 % (README, "A study for the dagger variant's slow pilot", 2026-12-24). On all 16 dagger
+# (task, pilot) cells at the paper's protocol (paired on the same episodes as the method's rule; README, "The lengthened
+# probe at the paper's protocol"): 4 cells significantly better (charger slow +93.3, the longer-trained charger's slow
+# +96.3, peg slow +5.3, charger noisy +3.3) and one worse, the longer-trained charger's laggy pilot, -6.0 [-11.3, -0.7].
+# The rule set before the runs (no cell significantly worse) keeps it off, the method's rule; on to study. It costs a
+# second forward-model call per act (the probe's intent is not the output's).
 PROBE_LENGTHEN = False
 
 
