@@ -163,6 +163,7 @@ class AdaptiveCSACopilot(Copilot):
         self.effective_gain = effective_gain(self.rule, probe_error, self.name)
         # the copilot the probe runs: CSA-dagger itself (under a_u's intent), or with probe_intent off its plain student
         self._probe_csa = csa if not csa.dagger or self.rule.probe_intent else csa.with_dagger(False)
+        self._lengthens_probe = csa.dagger and self.rule.lengthens_probe  # CSA-dagger's probe under a lengthened a_u's intent
         self.last_choice: AlphaChoice | None = None
         self._thresholds, self._levels = (t.to(self.device) for t in alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho,
                                                                                     self.effective_gain))
@@ -190,9 +191,7 @@ class AdaptiveCSACopilot(Copilot):
         probe = probe_csa.act_given_intent(state, user_action, rule.probe_alpha, intent if probe_csa.dagger else None)
         restored = None
         if rule.restore_max > 1.0:  # a timid action lengthened first, its remaining displacement read as noise
-            n = self.csa.normalizer
-            restored = torch.maximum(torch.minimum(user_action * restore_magnitude(user_action, probe, rule)[:, None], n.action_max),
-                                     n.action_min)
+            restored = self._within_range(user_action * restore_magnitude(user_action, probe, rule)[:, None])
         sigma_hat = (((user_action if restored is None else restored) - probe) * self._scale).norm(dim=-1)  # `noise_level`, normalised
         alpha = level_alpha(sigma_hat, self._thresholds, self._levels, cap)
         if restored is not None and rule.restore_explained > 0.0:  # a timid action, explained: returned as restored
@@ -203,7 +202,7 @@ class AdaptiveCSACopilot(Copilot):
         # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call (the lengthened
         # probe's intent is another action's: the chosen level's call then reads its own, `probe_lengthen`)
         probe_intent = self._probe_csa.dagger and not self.rule.is_constant
-        lengthened_probe = probe_intent and self.rule.lengthens_probe
+        lengthened_probe = self._lengthens_probe  # implies probe_intent
         probed = self.probe_intent_action(user_action) if lengthened_probe else user_action
         intent = self.csa.intent(state, probed) if probe_intent else None
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
@@ -227,8 +226,12 @@ class AdaptiveCSACopilot(Copilot):
     def probe_intent_action(self, user_action: Tensor) -> Tensor:
         """The action whose intent CSA-dagger's lengthened probe reads (`AdaptiveRule.probe_lengthen`): a_u times
         restore_max, within the data's action range (the bounds restoration lengthens within)."""
+        return self._within_range(user_action * self.rule.restore_max)
+
+    def _within_range(self, action: Tensor) -> Tensor:
+        """`action` clamped to the data's action range (the normaliser's), where every lengthened action stays."""
         n = self.csa.normalizer
-        return torch.maximum(torch.minimum(user_action * self.rule.restore_max, n.action_max), n.action_min)
+        return torch.maximum(torch.minimum(action, n.action_max), n.action_min)
 
     def _at(self, state: Tensor, user_action: Tensor, alpha: float, probe: Tensor | None, intent: Tensor | None) -> Tensor:
         """CSA at one alpha; alpha 0 is a copy of a_u (as `Copilot.act`: never the caller's own array), the probe level

@@ -56,7 +56,11 @@ class AdaptiveTable:
 
     def probe_intent_action(self, user_action: np.ndarray) -> np.ndarray:
         """The action whose intent the lengthened probe reads (`AdaptiveCSACopilot.probe_intent_action`, in float32)."""
-        return np.maximum(np.minimum(user_action * np.float32(self.rule["restore_max"]), self.action_max), self.action_min)
+        return self._within_range(user_action * np.float32(self.rule["restore_max"]))
+
+    def _within_range(self, action: np.ndarray) -> np.ndarray:
+        """`action` clamped to the data's action range, where every lengthened action stays (`AdaptiveCSACopilot._within_range`)."""
+        return np.maximum(np.minimum(action, self.action_max), self.action_min)
 
     @property
     def constant(self) -> bool:
@@ -92,7 +96,7 @@ class AdaptiveTable:
         aligned = (dot >= np.float32(self.rule["restore_cos"]) * np.sqrt(user_sq * probe_sq)) & (user_sq > 0)
         k = np.clip(dot / np.maximum(user_sq, np.finfo(np.float32).tiny), 1.0, self.rule["restore_max"]).astype(np.float32)
         k = np.where(aligned, k, np.float32(1.0))
-        return np.maximum(np.minimum(user_action * k[:, None], self.action_max), self.action_min)
+        return self._within_range(user_action * k[:, None])
 
     def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float, original: np.ndarray | None = None) -> np.ndarray:
         """alpha [B] (float64) of each row (`AdaptiveCSACopilot.choose_alpha` after its probe call); `user_action`:
