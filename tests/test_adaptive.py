@@ -206,6 +206,7 @@ def test_an_act_that_lengthens_no_row_runs_the_forward_model_once(csa, monkeypat
     ({"probe_intent": 0.5}, "probe_intent must be 0 or 1"),
     ({"probe_intent": "no"}, "probe_intent must be 0 or 1"),
     ({"probe_lengthen": 2}, "probe_lengthen must be 0 or 1"),
+    ({"probe_lengthen_room": 0.5}, "probe_lengthen_room must be a finite number >= 1"),
 ])
 def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -571,19 +572,25 @@ def test_without_the_probes_intent_the_dagger_variant_picks_csa_adaptives_alpha(
 
 
 def test_the_lengthened_probe_reads_the_intent_of_a_u_lengthened_and_the_output_its_own(csa, monkeypatch):
-    """probe_lengthen: the probe is CSA-dagger under the intent of clamp(restore_max * a_u) to the data's range; every
-    row's output is still CSA-dagger at its alpha on the (restored) action under that action's own intent, the forward
-    model runs twice per act even when no row is lengthened, and the constant is a no-op without a_u's intent or
-    without restoration."""
+    """probe_lengthen: the probe is CSA-dagger under the intent of clamp(restore_max * a_u) to the data's range on the
+    rows with room to grow (probe_lengthen_room * a_u in range), of a_u itself on the others; every row's output is
+    still CSA-dagger at its alpha on the (restored) action under that action's own intent, the forward model runs twice
+    per act even when no row is lengthened, and the constant is a no-op without a_u's intent or without restoration."""
     rule = AdaptiveRule(probe_lengthen=True)
     copilot = AdaptiveCSACopilot(csa[True], rule)
     s, a = batch(48, seed=8, scale=0.5)
+    a[:16] *= 2.0  # rows up to the range's bounds: some with no room to double
     out = copilot.act(s, a, 1.0)
     choice = copilot.last_choice
     st, at = torch.from_numpy(s), torch.from_numpy(a)
     n = csa[True].normalizer
-    lengthened = torch.maximum(torch.minimum(at * rule.restore_max, n.action_max), n.action_min)
+    clamped = torch.maximum(torch.minimum(at * rule.restore_max, n.action_max), n.action_min)
+    roomy = ((at * rule.probe_lengthen_room <= n.action_max) & (at * rule.probe_lengthen_room >= n.action_min)).all(-1)
+    assert 0 < int(roomy.sum()) < len(a) and rule.probe_lengthen_room == 2.0
+    lengthened = torch.where(roomy[:, None], clamped, at)
     assert torch.equal(copilot.probe_intent_action(at), lengthened) and not torch.equal(lengthened, at)
+    every_row = AdaptiveCSACopilot(csa[True], AdaptiveRule(probe_lengthen=True, probe_lengthen_room=1.0))
+    assert torch.equal(every_row.probe_intent_action(at), clamped)  # room 1: every row lengthened (the form of 0b1e4bc)
     expected_probe = csa[True].act_given_intent(st, at, rule.probe_alpha, csa[True].intent(st, lengthened))
     assert torch.equal(choice.probe, expected_probe) and len(torch.unique(choice.alpha)) > 1
     method = AdaptiveCSACopilot(csa[True], AdaptiveRule())

@@ -317,6 +317,10 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
             same = chosen == torch_alpha
             assert same.mean() >= 0.999, f"{name} cap {cap}: {int((~same).sum())} rows at another level"
             assert float(np.abs(out[same] - expected[same]).max()) <= ATOL
+    if runtime.lengthened:  # the runtime lengthens the probe's action on the rows torch does (those with room to grow) only
+        theirs = reference.probe_intent_action(torch.from_numpy(action)).numpy()
+        np.testing.assert_array_equal(runtime.adaptive.probe_intent_action(action), theirs)
+        assert 0 < int((theirs == action).all(-1).sum()) < len(action)
     one = np.stack([runtime.act(s, a, 1.0) for s, a in zip(state[:20], action[:20])])  # batch 1 takes the io_binding path
     np.testing.assert_allclose(one, runtime.act(state[:20], action[:20], 1.0), atol=1e-6)
     np.testing.assert_array_equal(runtime.act(state, action, 0.0), action)

@@ -45,7 +45,8 @@ Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the r
 1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
 when the rule lengthens a row, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
 alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised action;
-with `AdaptiveRule.probe_lengthen` on, its probe reads the intent of a_u lengthened restore_max times, and the forward model
+with `AdaptiveRule.probe_lengthen` on, its probe reads the intent of a_u lengthened restore_max times (on the rows with room
+to grow, `probe_lengthen_room`), and the forward model
 runs twice, the chosen level's call reading the intent of the action it denoises). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
@@ -225,8 +226,14 @@ class AdaptiveCSACopilot(Copilot):
 
     def probe_intent_action(self, user_action: Tensor) -> Tensor:
         """The action whose intent CSA-dagger's lengthened probe reads (`AdaptiveRule.probe_lengthen`): a_u times
-        restore_max, within the data's action range (the bounds restoration lengthens within)."""
-        return self._within_range(user_action * self.rule.restore_max)
+        restore_max, within the data's action range (the bounds restoration lengthens within), on the rows with room to
+        grow (`probe_lengthen_room` times a_u within that range); a_u itself on the others."""
+        lengthened = self._within_range(user_action * self.rule.restore_max)
+        room = self.rule.probe_lengthen_room
+        if room == 1.0:  # every row (the form before the room test)
+            return lengthened
+        roomy = user_action * room
+        return torch.where((self._within_range(roomy) == roomy).all(-1, keepdim=True), lengthened, user_action)
 
     def _within_range(self, action: Tensor) -> Tensor:
         """`action` clamped to the data's action range (the normaliser's), where every lengthened action stays."""

@@ -107,6 +107,15 @@ PLAIN_GAIN_MAX = 1.0
 # The rule set before the runs (no cell significantly worse) keeps it off, the method's rule; on to study. It costs a
 # second forward-model call per act (the probe's intent is not the output's).
 PROBE_LENGTHEN = False
+# The lengthened probe (`PROBE_LENGTHEN`) lengthens only the rows with room to grow: those whose every component times
+# PROBE_LENGTHEN_ROOM stays inside the data's action range (raw units, the bounds restoration lengthens within), i.e. a_u
+# at most half-way to its bounds in every dimension; the other rows' probe reads a_u's own intent, as the method's does.
+# A slowed action (0.22-0.53 of the expert's in our configs) has that room; a full-length one has not: on ManiSkill every
+# expert action in the datasets has a component at its bound (the gripper command, +-1), so a laggy action (a repeated
+# expert one) or a noised one keeps its own intent. Why: on the longer-trained charger the probe lengthened on every row
+# cost the laggy pilot -6.0 [-11.3, -0.7] (README, "The lengthened probe at the paper's protocol"). Set after those runs,
+# on this reading of them, so their reported episodes were used twice; 2 (half-way) was not tuned. 1: every row (0b1e4bc).
+PROBE_LENGTHEN_ROOM = 2.0
 
 
 @dataclass(frozen=True)
@@ -132,6 +141,8 @@ class AdaptiveRule:
     # CSA-dagger's probe under the intent of a_u lengthened restore_max times (`PROBE_LENGTHEN`); off with probe_intent
     # or restore_max 1; CSA ignores it
     probe_lengthen: bool = PROBE_LENGTHEN
+    # the lengthened probe lengthens only rows whose every component times this stays in range (`PROBE_LENGTHEN_ROOM`); 1: all
+    probe_lengthen_room: float = PROBE_LENGTHEN_ROOM
 
     def __post_init__(self) -> None:
         for name in ("probe_intent", "probe_lengthen"):
@@ -162,6 +173,9 @@ class AdaptiveRule:
         if isinstance(self.plain_gain_max, bool) or not isinstance(self.plain_gain_max, (int, float)) or not (
                 math.isfinite(self.plain_gain_max) and self.plain_gain_max >= 0.0):
             raise ValueError(f"AdaptiveRule.plain_gain_max must be a finite number >= 0 (0: no bound), got {self.plain_gain_max!r}")
+        if isinstance(self.probe_lengthen_room, bool) or not isinstance(self.probe_lengthen_room, (int, float)) or not (
+                math.isfinite(self.probe_lengthen_room) and self.probe_lengthen_room >= 1.0):
+            raise ValueError(f"AdaptiveRule.probe_lengthen_room must be a finite number >= 1 (1: every row), got {self.probe_lengthen_room!r}")
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
@@ -263,5 +277,5 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
-__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "RESTORE_COS", "RESTORE_EXPLAINED",
+__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
            "RESTORE_MAX", "AdaptiveRule", "effective_gain", "probe_error_at", "recorded_probe_error"]
