@@ -145,7 +145,7 @@ def test_a_given_intent_is_the_intent_the_call_would_compute(ckpts, scripted):
 
 
 @pytest.mark.parametrize("rule, intents", [(AdaptiveRule(restore_max=1.0), 1), (AdaptiveRule(), 2), (AdaptiveRule(probe_intent=False), 1),
-                                           (AdaptiveRule(restore_max=1.0, probe_intent=False), 1), (AdaptiveRule(probe_lengthen=True), 2)])
+                                           (AdaptiveRule(restore_max=1.0, probe_intent=False), 1), (AdaptiveRule(probe_lengthen=False), 2)])
 def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, monkeypatch, rule, intents):
     """Once for the probe and the chosen level's call; once more, for the restored action, when the rule restores."""
     inner = csa[True].with_dagger(True)
@@ -171,9 +171,10 @@ def test_the_dagger_adaptive_copilot_runs_the_forward_model_once_per_act(csa, mo
 
 
 def test_an_act_that_lengthens_no_row_runs_the_forward_model_once(csa, monkeypatch):
-    """The restored action's intent is computed only when a row was lengthened: otherwise it is a_u's, already known."""
+    """The restored action's intent is computed only when a row was lengthened: otherwise it is a_u's, already known
+    (the probe under a_u's own intent, probe_lengthen=0: with the lengthened probe the output's intent is never the probe's)."""
     inner = csa[True].with_dagger(True)
-    copilot = AdaptiveCSACopilot(inner, AdaptiveRule())
+    copilot = AdaptiveCSACopilot(inner, AdaptiveRule(probe_lengthen=False))
     s, a = batch(64, seed=5)
     copilot.act(s, a, 1.0)
     kept = ~(copilot.last_choice.restored != torch.from_numpy(a)).any(-1).numpy()  # the rows restoration leaves alone
@@ -593,9 +594,10 @@ def test_the_lengthened_probe_reads_the_intent_of_a_u_lengthened_and_the_output_
     assert torch.equal(every_row.probe_intent_action(at), clamped)  # room 1: every row lengthened (the form of 0b1e4bc)
     expected_probe = csa[True].act_given_intent(st, at, rule.probe_alpha, csa[True].intent(st, lengthened))
     assert torch.equal(choice.probe, expected_probe) and len(torch.unique(choice.alpha)) > 1
-    method = AdaptiveCSACopilot(csa[True], AdaptiveRule())
-    method.act(s, a, 1.0)
-    assert not torch.equal(method.last_choice.probe, choice.probe)  # the method's probe reads a_u's own intent
+    assert AdaptiveRule().lengthens_probe  # the method's rule (PROBE_LENGTHEN)
+    own = AdaptiveCSACopilot(csa[True], AdaptiveRule(probe_lengthen=False))
+    own.act(s, a, 1.0)
+    assert not torch.equal(own.last_choice.probe, choice.probe)  # probe_lengthen=0: the probe reads a_u's own intent
     denoised = a if choice.restored is None else choice.restored.numpy()
     for i, alpha in enumerate(choice.alpha.tolist()):
         np.testing.assert_allclose(out[i], csa[True].act(s[i], denoised[i], alpha), atol=1e-6, err_msg=f"row {i}")

@@ -281,20 +281,20 @@ def exported_adaptive(exported):
     root = Path(ckpts["student"]).parent
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
              "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx"), "plain_probe": str(root / "plain_probe.onnx"),
-             "lengthened": str(root / "lengthened.onnx")}
+             "own_intent": str(root / "own_intent.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "restore_max=1", "--out", paths["no_restore"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_intent=0", "--out", paths["plain_probe"]])
-    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_lengthen=1", "--out", paths["lengthened"]])
+    export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_lengthen=0", "--out", paths["own_intent"]])
     return ckpts, paths
 
 
 @pytest.mark.parametrize("name, path, rule", [("csa-adaptive", "csa-adaptive", None), ("csa-dagger-adaptive", "csa-dagger-adaptive", None),
                                               ("csa-dagger-adaptive", "no_restore", {"restore_max": 1.0}),
                                               ("csa-dagger-adaptive", "plain_probe", {"probe_intent": False}),
-                                              ("csa-dagger-adaptive", "lengthened", {"probe_lengthen": True})])
+                                              ("csa-dagger-adaptive", "own_intent", {"probe_lengthen": False})])
 def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name, path, rule):
     from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
     from csa_lightning.copilots.adaptive_rule import AdaptiveRule
@@ -304,7 +304,7 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
     assert runtime.name == name and runtime.nfe(0.5) == 2 and runtime.nfe(0.0) == 0
     assert runtime.adaptive.restores == (rule != {"restore_max": 1.0})  # the method's rule restores; restore_max=1 does not
     assert runtime.gated == (path == "plain_probe")  # the plain probe: one graph with an intent_gate input
-    assert runtime.lengthened == (path == "lengthened")  # the lengthened probe: one graph with an intent_action input
+    assert runtime.lengthened == (path == "csa-dagger-adaptive")  # the method's lengthened probe: a graph with an intent_action input
     dagger = name == "csa-dagger-adaptive"
     state, action = sample_inputs(torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES, seed=5)
     for scripted in (True, False):
@@ -376,9 +376,9 @@ def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path, edit):
 @pytest.mark.parametrize("constant, what, name", [("probe_intent", "plain-probe", "intent_gate"),
                                                 ("probe_lengthen", "lengthened-probe", "intent_action")])
 def test_a_probe_rule_without_its_graph_input_is_refused(exported_adaptive, tmp_path, constant, what, name):
-    """A dagger graph that computes its intent from user_action inside cannot run the plain or the lengthened probe:
-    the runtime says to re-export."""
-    path = with_adaptive_table(exported_adaptive[1]["csa-dagger-adaptive"], tmp_path / "no_input.onnx",
+    """A dagger graph that computes its intent from user_action inside (probe_lengthen=0) cannot run the plain or the
+    lengthened probe: the runtime says to re-export."""
+    path = with_adaptive_table(exported_adaptive[1]["own_intent"], tmp_path / "no_input.onnx",
                                lambda table: {**table, "rule": {**table["rule"], constant: constant == "probe_lengthen"}})
     with pytest.raises(ValueError, match=f"{what} adaptive rule but no {name} input.*re-export"):
         OnnxCopilot(path)

@@ -41,13 +41,16 @@ runs the gain unscaled, with a warning. `error_reference=0` is the unscaled rule
 `plain_gain_max` (1: never a level above the noise it measures, since the plain student reads no intent and would put
 the state's mode in the pilot's place); CSA-dagger, which keeps a_u's intent, is not bounded (`PLAIN_GAIN_MAX`).
 
+CSA-dagger's probe reads the intent of a_u lengthened restore_max times (`AdaptiveRule.probe_lengthen`), on the rows with
+room to grow (`probe_lengthen_room`; a_u's own intent on the others): a slowed action's own intent is slowed too, and a
+probe under it falls short of the expert's action.
+
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
-1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more for the restored action
-when the rule lengthens a row, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's, the
-alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised action;
-with `AdaptiveRule.probe_lengthen` on, its probe reads the intent of a_u lengthened restore_max times (on the rows with room
-to grow, `probe_lengthen_room`), and the forward model
-runs twice, the chosen level's call reading the intent of the action it denoises). Rows whose level is 0 get
+1; CSA-dagger: the forward model twice per act, for the probe's intent and for the intent of the action the chosen level's
+call denoises, `extra_calls`; with `probe_lengthen` off, once per act, its intent shared by both calls, and once more for
+the restored action when the rule lengthens a row; with `AdaptiveRule.probe_intent` off, its probe is the plain student's,
+the alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised
+action). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
 rows still costs each row exactly one student evaluation after the probe.
 """
@@ -200,8 +203,8 @@ class AdaptiveCSACopilot(Copilot):
         return AlphaChoice(alpha, sigma_hat, probe, restored)
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
-        # CSA-dagger: the forward model once per act, shared by the probe and the chosen level's call (the lengthened
-        # probe's intent is another action's: the chosen level's call then reads its own, `probe_lengthen`)
+        # CSA-dagger: the probe's intent is the lengthened a_u's (`probe_lengthen`, the method's), and the chosen level's
+        # call then reads its own action's; with probe_lengthen off, a_u's, shared by both calls when no row is restored
         probe_intent = self._probe_csa.dagger and not self.rule.is_constant
         lengthened_probe = self._lengthens_probe  # implies probe_intent
         probed = self.probe_intent_action(user_action) if lengthened_probe else user_action
@@ -268,10 +271,10 @@ class AdaptiveCSACopilot(Copilot):
         return 1 if self.rule.is_constant else 2
 
     def extra_calls(self, alpha: float) -> int:
-        """CSA-dagger's forward model, at most: once per act, shared by the probe and the chosen level's call, and once
-        more for the restored action's intent when the rule restores (`restore_max` > 1) and a row was lengthened (an act
-        that lengthens none runs it once, but for a lengthened probe's, `probe_lengthen`: twice); with `probe_intent` off,
-        once (the denoised action's intent: the probe is the plain student's)."""
+        """CSA-dagger's forward model, at most: twice per act with the lengthened probe (`probe_lengthen`, the method's:
+        the probe's intent and the denoised action's); without it, once, shared by the probe and the chosen level's
+        call, and once more for the restored action's intent when the rule restores (`restore_max` > 1) and a row was
+        lengthened; with `probe_intent` off, once (the denoised action's intent: the probe is the plain student's)."""
         if not (self.csa.dagger and self.nfe(alpha) > 0):
             return 0
         return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1

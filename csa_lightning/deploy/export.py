@@ -25,8 +25,9 @@ the action scale), which `OnnxCopilot` applies in numpy (`csa_lightning.runtime.
 then one call per chosen level, the `alpha` of `act` being the cap, as in torch. For csa-dagger-adaptive with the
 plain probe (`--adaptive_rule probe_intent=0`) the graph has a fourth input, intent_gate [1] (`FoldedCSA.step_gated`:
 1 CSA-dagger, 0 the plain student), so that one graph serves both calls; it computes the forward model in both. With the
-lengthened probe (`--adaptive_rule probe_lengthen=1`) the fourth input is intent_action [B, A], the action whose intent
-CSA-dagger reads (`IntentOf`: user_action for its calls at the chosen level, user_action lengthened for the probe).
+lengthened probe (the method's rule, `AdaptiveRule.probe_lengthen`) the fourth input is intent_action [B, A], the action
+whose intent CSA-dagger reads (`IntentOf`: user_action for its calls at the chosen level, user_action lengthened for the
+probe); `--adaptive_rule probe_lengthen=0` exports the three-input graph.
 
 Metadata (ONNX metadata_props, keys `csa.*`, JSON values): format, copilot name, state / action dims,
 action bounds (null: unbounded), the normaliser statistics (the data's range), the sigma schedule,
