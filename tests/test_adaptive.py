@@ -575,8 +575,9 @@ def test_without_the_probes_intent_the_dagger_variant_picks_csa_adaptives_alpha(
 def test_the_lengthened_probe_reads_the_intent_of_a_u_lengthened_and_the_output_its_own(csa, monkeypatch):
     """probe_lengthen: the probe is CSA-dagger under the intent of clamp(restore_max * a_u) to the data's range on the
     rows with room to grow (probe_lengthen_room * a_u in range), of a_u itself on the others; every row's output is
-    still CSA-dagger at its alpha on the (restored) action under that action's own intent, the forward model runs twice
-    per act even when no row is lengthened, and the constant is a no-op without a_u's intent or without restoration."""
+    still CSA-dagger at its alpha on the (restored) action under that action's own intent, the forward model runs once
+    more only on an act whose probe read a lengthened action (a row without room is the rule without the lengthened
+    probe, bit for bit), and the constant is a no-op without a_u's intent or without restoration."""
     rule = AdaptiveRule(probe_lengthen=True)
     copilot = AdaptiveCSACopilot(csa[True], rule)
     s, a = batch(48, seed=8, scale=0.5)
@@ -606,9 +607,14 @@ def test_the_lengthened_probe_reads_the_intent_of_a_u_lengthened_and_the_output_
     calls = {"intent": 0}
     intent = csa[True].intent
     monkeypatch.setattr(csa[True], "intent", lambda *x: calls.__setitem__("intent", calls["intent"] + 1) or intent(*x))
-    kept = ((choice.restored == at).all(-1) & (choice.alpha > 0)).nonzero()[0, 0]  # a row neither lengthened nor left as is
-    copilot.act(s[kept:kept + 1], a[kept:kept + 1], 1.0)
-    assert calls["intent"] == 2 and copilot.extra_calls(1.0) == 2
+    denoised_rows = (choice.restored == at).all(-1) & (choice.alpha > 0)  # rows neither restored nor left as is
+    for has_room, intents in ((True, 2), (False, 1)):  # the forward model once more only when the probe's action was lengthened
+        i = (denoised_rows & (roomy == has_room)).nonzero()[0, 0]
+        calls["intent"] = 0
+        out_i = copilot.act(s[i:i + 1], a[i:i + 1], 1.0)
+        assert calls["intent"] == intents and copilot.extra_calls(1.0) == 2
+        if not has_room:  # no room: the probe reads a_u's own intent, so this is the rule without the lengthened probe, bit for bit
+            np.testing.assert_array_equal(out_i, own.act(s[i:i + 1], a[i:i + 1], 1.0))
     monkeypatch.undo()
     for off in ({"probe_intent": False}, {"restore_max": 1.0}):  # no probe under a_u's intent, or nothing to lengthen it by
         with_it, without = (AdaptiveCSACopilot(csa[True], AdaptiveRule(**off, probe_lengthen=flag)) for flag in (True, False))

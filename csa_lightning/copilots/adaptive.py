@@ -46,9 +46,9 @@ room to grow (`probe_lengthen_room`; a_u's own intent on the others): a slowed a
 probe under it falls short of the expert's action.
 
 Cost: one probe call plus one call at the chosen level per act (`nfe` = 2; the rule's constant form:
-1; CSA-dagger: the forward model twice per act, for the probe's intent and for the intent of the action the chosen level's
-call denoises, `extra_calls`; with `probe_lengthen` off, once per act, its intent shared by both calls, and once more for
-the restored action when the rule lengthens a row; with `AdaptiveRule.probe_intent` off, its probe is the plain student's,
+1; CSA-dagger: the forward model once per act, its intent shared by both calls, and once more when a row is lengthened,
+for the probe (`probe_lengthen`) or by restoration, since the chosen level's call then reads the intent of the action it
+denoises, `extra_calls`; with `AdaptiveRule.probe_intent` off, its probe is the plain student's,
 the alpha it picks csa-adaptive's but for csa-adaptive's gain bound, and the forward model runs once, for the denoised
 action). Rows whose level is 0 get
 a_u back with no second call; rows are grouped by level (<= 30 distinct levels), so a batch of B
@@ -204,10 +204,11 @@ class AdaptiveCSACopilot(Copilot):
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
         # CSA-dagger: the probe's intent is the lengthened a_u's (`probe_lengthen`, the method's), and the chosen level's
-        # call then reads its own action's; with probe_lengthen off, a_u's, shared by both calls when no row is restored
+        # call then reads its own action's; a_u's when no row is lengthened, shared by both calls when no row is restored
         probe_intent = self._probe_csa.dagger and not self.rule.is_constant
-        lengthened_probe = self._lengthens_probe  # implies probe_intent
-        probed = self.probe_intent_action(user_action) if lengthened_probe else user_action
+        probed = self.probe_intent_action(user_action) if self._lengthens_probe else user_action  # implies probe_intent
+        # no row with room to grow (the usual batch of a pilot whose actions are full length): the probe read a_u's own intent
+        lengthened_probe = probed is not user_action and not torch.equal(probed, user_action)
         intent = self.csa.intent(state, probed) if probe_intent else None
         choice = self.last_choice = self.choose_alpha(state, user_action, alpha, intent)
         alphas, probe = choice.alpha, choice.probe
@@ -271,10 +272,10 @@ class AdaptiveCSACopilot(Copilot):
         return 1 if self.rule.is_constant else 2
 
     def extra_calls(self, alpha: float) -> int:
-        """CSA-dagger's forward model, at most: twice per act with the lengthened probe (`probe_lengthen`, the method's:
-        the probe's intent and the denoised action's); without it, once, shared by the probe and the chosen level's
-        call, and once more for the restored action's intent when the rule restores (`restore_max` > 1) and a row was
-        lengthened; with `probe_intent` off, once (the denoised action's intent: the probe is the plain student's)."""
+        """CSA-dagger's forward model, at most: once per act, shared by the probe and the chosen level's call, and once
+        more when the rule restores (`restore_max` > 1) and a row was lengthened, for the probe (`probe_lengthen`, on
+        the rows with room to grow) or by restoration: the chosen level's call then reads the intent of the action it
+        denoises; with `probe_intent` off, once (the denoised action's intent: the probe is the plain student's)."""
         if not (self.csa.dagger and self.nfe(alpha) > 0):
             return 0
         return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1

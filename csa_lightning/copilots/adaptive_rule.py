@@ -107,7 +107,7 @@ PLAIN_GAIN_MAX = 1.0
 # gains (charger +93.3, longer-trained charger +96.3, peg +5.3), the other nine ManiSkill cells repeat the rule without it
 # episode for episode, and the lander's four are within noise (noisy -1.0 [-3.3, +1.0], slow -0.3 [-1.3, +0.7]): no cell
 # significantly worse, so it is the method's rule since then. 0: the rule before (the probe under a_u's own intent).
-# It costs a second forward-model call per act (the probe's intent is not the output's).
+# It costs a second forward-model call on an act that lengthens a row for the probe (its intent is then not the output's).
 PROBE_LENGTHEN = True
 # The lengthened probe (`PROBE_LENGTHEN`) lengthens only the rows with room to grow: those whose every component times
 # PROBE_LENGTHEN_ROOM stays inside the data's action range (raw units, the bounds restoration lengthens within), i.e. a_u
