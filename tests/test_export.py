@@ -366,7 +366,8 @@ def with_adaptive_table(source: str, out: Path, edit) -> Path:
 
 
 @pytest.mark.parametrize("edit", [lambda table: {**table, "levels": table["levels"][:-1]},
-                                  lambda table: {**table, "rule": {**table["rule"], "restore_explained": 1.5}}])
+                                  lambda table: {**table, "rule": {**table["rule"], "restore_explained": 1.5}},
+                                  lambda table: {**table, "rule": {**table["rule"], "probe_lengthen_room": 0.5}}])
 def test_a_damaged_adaptive_table_is_refused(exported_adaptive, tmp_path, edit):
     path = with_adaptive_table(exported_adaptive[1]["csa-adaptive"], tmp_path / "damaged.onnx", edit)
     with pytest.raises(ValueError, match="inconsistent csa.adaptive table.*export --adaptive"):
