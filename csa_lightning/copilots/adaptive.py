@@ -232,12 +232,15 @@ class AdaptiveCSACopilot(Copilot):
         """The action whose intent CSA-dagger's lengthened probe reads (`AdaptiveRule.probe_lengthen`): a_u times
         restore_max, within the data's action range (the bounds restoration lengthens within), on the rows with room to
         grow (`probe_lengthen_room` times a_u within that range); a_u itself on the others."""
+        room, n = self.rule.probe_lengthen_room, self.csa.normalizer
+        rows = None  # room 1: every row (the form before the room test)
+        if room != 1.0:
+            roomy = user_action * room
+            rows = ((roomy <= n.action_max) & (roomy >= n.action_min)).all(-1, keepdim=True)
+            if not bool(rows.any()):  # no row with room (the usual act of a full-length pilot): a_u itself, nothing to clamp
+                return user_action
         lengthened = self._within_range(user_action * self.rule.restore_max)
-        room = self.rule.probe_lengthen_room
-        if room == 1.0:  # every row (the form before the room test)
-            return lengthened
-        roomy = user_action * room
-        return torch.where((self._within_range(roomy) == roomy).all(-1, keepdim=True), lengthened, user_action)
+        return lengthened if rows is None else torch.where(rows, lengthened, user_action)
 
     def _within_range(self, action: Tensor) -> Tensor:
         """`action` clamped to the data's action range (the normaliser's), where every lengthened action stays."""

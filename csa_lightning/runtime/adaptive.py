@@ -57,12 +57,14 @@ class AdaptiveTable:
     def probe_intent_action(self, user_action: np.ndarray) -> np.ndarray:
         """The action whose intent the lengthened probe reads (`AdaptiveCSACopilot.probe_intent_action`, in float32): on
         the rows with room to grow (exports before `probe_lengthen_room` lengthen every row)."""
+        room, rows = float(self.rule.get("probe_lengthen_room", 1.0)), None
+        if room != 1.0:
+            roomy = user_action * np.float32(room)
+            rows = ((roomy <= self.action_max) & (roomy >= self.action_min)).all(-1, keepdims=True)
+            if not rows.any():  # no row with room: a_u itself
+                return user_action
         lengthened = self._within_range(user_action * np.float32(self.rule["restore_max"]))
-        room = float(self.rule.get("probe_lengthen_room", 1.0))
-        if room == 1.0:
-            return lengthened
-        roomy = user_action * np.float32(room)
-        return np.where((self._within_range(roomy) == roomy).all(-1, keepdims=True), lengthened, user_action)
+        return lengthened if rows is None else np.where(rows, lengthened, user_action)
 
     def _within_range(self, action: np.ndarray) -> np.ndarray:
         """`action` clamped to the data's action range, where every lengthened action stays (`AdaptiveCSACopilot._within_range`)."""
@@ -80,7 +82,7 @@ class AdaptiveTable:
             bounds = [None if meta.get(k) is None else np.asarray(meta[k], np.float32) for k in ("action_min", "action_max")]
             table = cls(float(meta["probe_alpha"]), np.asarray(thresholds, np.float32),
                         np.asarray(meta["levels"], np.float64), np.asarray(meta["scale"], np.float32), dict(meta["rule"]), *bounds)
-            restore = (float(table.rule.get("restore_max", 1.0)), float(table.rule.get("restore_cos", 1.0)),
+            constants = (float(table.rule.get("restore_max", 1.0)), float(table.rule.get("restore_cos", 1.0)),
                        float(table.rule.get("restore_explained", 0.0)), float(table.rule.get("probe_lengthen_room", 1.0)))
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{source} has an unreadable csa.adaptive entry ({err!r}): re-export it with `export --adaptive`") from None
@@ -88,7 +90,8 @@ class AdaptiveTable:
         if (levels.ndim != 1 or t.shape != (levels.size - 1,) or scale.shape != (action_dim,) or np.isnan(t).any()
                 or np.any(np.diff(t) < 0) or not np.isfinite(levels).all() or not np.isfinite(scale).all() or not (scale > 0).all()
                 or not (0.0 <= levels.min() and levels.max() <= 1.0)
-                or not (np.isfinite(restore).all() and restore[0] >= 1.0 and 0.0 < restore[1] <= 1.0 and 0.0 <= restore[2] < 1.0 and restore[3] >= 1.0)
+                or not (np.isfinite(constants).all() and constants[0] >= 1.0 and 0.0 < constants[1] <= 1.0 and 0.0 <= constants[2] < 1.0
+                        and constants[3] >= 1.0)
                 or (table.restores and any(b is None or b.shape != (action_dim,) or not np.isfinite(b).all()
                                            for b in (table.action_min, table.action_max)))):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
