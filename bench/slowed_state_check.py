@@ -10,7 +10,7 @@ fixed to c: velocities times c, open fingers at the slowed open command). Per co
 CSA-dagger), state and alpha: the mean |copilot action - expert action| over the six arm dims (the
 pilot's own: (1 - c) * mean |a_expert|), the share of rows whose gripper sign is the expert's, and
 the median of |arm action| / |expert arm action|. Why: a copilot that treats slowed states as the
-expert's would pull the slow action toward the expert's on both (README, "Slowed training states").
+expert's would pull the slow action toward the expert's on both (docs/issue14.md, "Slowed training states").
 """
 
 from __future__ import annotations

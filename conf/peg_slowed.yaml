@@ -2,7 +2,7 @@
 # train on batches where half of the states have their joint velocities scaled by c ~ U(0, 1) and their
 # open fingers held at the slowed open command c's target
 # (data.slowed_state_fraction, csa_lightning/datamodules/slowed_states.py); the forward model and the
-# DDPM baseline are those of conf/peg.yaml (train that first). Results: README, "Slowed training states".
+# DDPM baseline are those of conf/peg.yaml (train that first). Results: docs/issue14.md, "Slowed training states".
 #   python -m csa_lightning fit --config conf/peg.yaml --stages forward,ddpm --skip_evaluate
 #   python -m csa_lightning fit --config conf/peg_slowed.yaml
 seed: 0
@@ -40,7 +40,7 @@ evaluate:                      # -> results.json / results.md / alpha_sweep.png 
   # csa_lightning/pilots/__init__.py): alpha 0.4 (sigma ~1) already erased the pilot's intent at 20K
   # transitions; widen with --alphas 0.1,0.2,...,1.0. For DDPM alpha is gamma: k = int(49 alpha) of 50
   alphas: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]   # conf/peg.yaml's grid and two levels above it: a copilot that reads
-  # slowed states as the expert's can restore more of the slow pilot's magnitude (README, "Slowed training states")
+  # slowed states as the expert's can restore more of the slow pilot's magnitude (docs/issue14.md, "Slowed training states")
   seeds: 10                    # the paper's protocol (sec. 4.3): 10 seeds x 30 episodes, reported
   episodes_per_seed: 30
   selection_seeds: 2           # alpha is chosen on 2 x 30 episodes of its own seed stream (csa_lightning.seeds)

@@ -4,7 +4,8 @@ A home of its own, apart from the copilot that applies it (`copilots/adaptive.py
 the rule is read where no student runs: the command line and configs parse and check overrides of it
 (`AdaptiveRule.from_settings`, `parse_overrides`), the evaluation keys its kept units on it, and an export writes it into
 the torch-free runtime's table. So this module imports no torch. Every constant is fixed once per method, never per task
-or pilot; `evaluate.adaptive_rule` overrides them to study the rule.
+or pilot; `evaluate.adaptive_rule` overrides them to study the rule. The studies the comments cite as "log, <section>" are
+sections of docs/issue14.md (the issue's research log), with their commands, configs and wall times.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ GRID_LEVELS = 30
 # A student of probe error e runs GAIN * ERROR_REFERENCE / e, so that one constant carries the rule to other tasks'
 # students (whose errors are 2-3x lower on the ManiSkill tasks). Chosen once, never per task: at the paper's protocol
 # (10 x 30 reported episodes, the same episodes for both) on the peg's and charger's students, it beat the unscaled
-# rule in 10 of 14 (task, pilot, variant) cells, with 3 within noise and 1 below (README, "Three students of one
+# rule in 10 of 14 (task, pilot, variant) cells, with 3 within noise and 1 below (log, "Three students of one
 # session"); 0 turns it off (the unscaled rule, the method's until 2026-12-22).
 ERROR_REFERENCE = 0.0638
 # Magnitude restoration (`restore_magnitude`): a user action that points where the probe points (cosine >= RESTORE_COS)
@@ -51,7 +52,7 @@ ERROR_REFERENCE = 0.0638
 # degrees) is a cosine that a uniformly random 7-D action (the noisy pilot's on ManiSkill) reaches to a given direction
 # with probability below 0.3 % (12-16 % in the lander's 2-D), and 5 restores the slowest pilot of our configs (eps 0.78,
 # factor 0.22) to within 10 %. On since 2026-12-22 (third session), after the paper's protocol (10 x 30 reported
-# episodes, the same episodes with and without it; README, "The slow pilot's bias, restored"): the slow pilot went from
+# episodes, the same episodes with and without it; log, "The slow pilot's bias, restored"): the slow pilot went from
 # 0.3 to 98.0 % (peg, csa-adaptive), 0.7 to 90.7 % (peg, dagger), 92.7 to 96.7 / 96.0 to 98.0 % (lander), and no other
 # (task, pilot, variant) cell moved beyond noise; charger slow 0 to 28.7 % (csa-adaptive; dagger still 0), its other
 # pilots within 2.4 points of the rule without it (another run, unpaired). `restore_max=1` is the rule without it.
@@ -65,7 +66,7 @@ RESTORE_MAX = 5.0
 # seed 0 and selection seed 0), restoration then denoising at the rule's alpha (0.14-0.21) in 30 % and 10 %. 0.5 (the
 # displacement left at most half the first) was set before any run, and so was the rule for adopting it: no (task,
 # pilot, variant) cell significantly worse. At the paper's protocol (10 x 30 reported episodes, paired on the same
-# episodes as the rule without it; README, "The restored action, not denoised") charger slow went from 28.7 to 92.7 %
+# episodes as the rule without it; log, "The restored action, not denoised") charger slow went from 28.7 to 92.7 %
 # (csa-adaptive) and 0 to 6.3 % (dagger), charger laggy +1.7 (csa-adaptive), and the other 21 cells moved within noise.
 RESTORE_EXPLAINED = 0.5
 # CSA-dagger's probe reads a_u's own intent (1, the method's rule) or the state alone (0: the plain student's probe, the
@@ -75,7 +76,7 @@ RESTORE_EXPLAINED = 0.5
 # student) the dagger probe of a slowed action points away from it (median cosine 0.55, 18 % of steps restored, the
 # gripper flipped on 22 % of steps, 0 % success), where the plain probe is aligned with it (median cosine 0.995, 99 %
 # restored, 0.8 % flipped, 33 % success). At the paper's protocol (10 x 30 reported episodes, paired on the same episodes
-# as the method's rule; README, "CSA-dagger's probe without the intent"), 0 lifts charger slow from 0 to 21.7 %, peg slow
+# as the method's rule; log, "CSA-dagger's probe without the intent"), 0 lifts charger slow from 0 to 21.7 %, peg slow
 # +7.7 and peg noised +3.0 points, and costs lander noisy -3.0 [-5.3, -0.7]; the other 8 cells are within noise. The rule
 # set before those runs (switch only if no cell is significantly worse) keeps 1, the method's; 0 stays to study.
 # Again with restore_explained (2026-12-23): 0 lifts dagger charger slow from 6.3 to 84.3 % and costs lander slow -1.3
@@ -86,7 +87,7 @@ PROBE_INTENT = True
 # replaces the pilot's intent by the state's mode; CSA-dagger keeps a_u's intent and is not bounded. It binds where
 # error_reference scales the gain above 1 (the ManiSkill students: 1.16-1.71), never on the lander (0.47). Set to 1 (the
 # literal estimate) before the runs, as was the rule for adopting it: no csa-adaptive (task, pilot) cell significantly
-# worse at the paper's protocol (10 x 30 reported episodes, paired on the same episodes as the rule without it; README,
+# worse at the paper's protocol (10 x 30 reported episodes, paired on the same episodes as the rule without it; log,
 # "csa-adaptive's gain, bounded", 2026-12-24). On the 12 cells it binds on (peg, charger, the longer-trained charger): the
 # longer-trained charger's noised +11.3 [+5.7, +17.0] and the charger's noisy +2.3 [+0.3, +4.3], the other 10 within
 # noise; action deviation lower in 9 cells, higher in 2 (laggy). The dagger variant did worse at gain 1 than at its
@@ -100,10 +101,10 @@ PLAIN_GAIN_MAX = 1.0
 # reaches it. The lengthened action points where a_u points at a length no slowed action of our configs falls short of
 # (RESTORE_MAX's comment). The call at the chosen level still reads the intent of the action it denoises. On every row
 # (room 1, 0b1e4bc), at the paper's protocol on all 16 dagger (task, pilot) cells (10 x 30 reported episodes, paired on
-# the same episodes as the rule without it; README, "The lengthened probe at the paper's protocol"): 4 cells significantly
+# the same episodes as the rule without it; log, "The lengthened probe at the paper's protocol"): 4 cells significantly
 # better (charger slow +93.3, the longer-trained charger's slow +96.3, peg slow +5.3, charger noisy +3.3) and one worse,
 # the longer-trained charger's laggy pilot, -6.0 [-11.3, -0.7], so it stayed off. With the room test (2026-12-24, third
-# session; README, "The lengthened probe, on the rows with room to grow"), on the same episodes: the slow cells keep their
+# session; log, "The lengthened probe, on the rows with room to grow"), on the same episodes: the slow cells keep their
 # gains (charger +93.3, longer-trained charger +96.3, peg +5.3), the other nine ManiSkill cells repeat the rule without it
 # episode for episode, and the lander's four are within noise (noisy -1.0 [-3.3, +1.0], slow -0.3 [-1.3, +0.7]): no cell
 # significantly worse, so it is the method's rule since then. 0: the rule before (the probe under a_u's own intent).

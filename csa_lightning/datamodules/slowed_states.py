@@ -5,7 +5,7 @@ the expert's path at a fraction of its speed, and its gripper command is scaled 
 fingers stop where the scaled command's position target holds them. Its states carry joint
 velocities and finger openings the expert's data never shows. A copilot trained on the expert's
 states alone reads them as the expert's pause before a grasp, or as a grasp under way, and answers
-with a pause or a flipped gripper (README, issue 14).
+with a pause or a flipped gripper (docs/issue14.md, "Slowed training states").
 
 `slow_down` shows the copilot those states during training: a random `fraction` of the states in
 each training batch get a factor c ~ U(0, 1); their velocity entries are multiplied by c and, where
