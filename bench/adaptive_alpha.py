@@ -62,6 +62,7 @@ def trace(copilot: AdaptiveCSACopilot, task: Task, pilot_name: str, eps: float, 
     pilot = make_pilot(pilot_name, task.make_expert(), eps, spec.action_low, spec.action_high)
     obs = env.reset(block_seeds("report", 0, 0, episodes))
     pilot.reset(episodes, 0)
+    copilot.reset(episodes)
     done = np.zeros(episodes, bool)
     alpha, sigma_hat, truth, explained = ([[] for _ in range(episodes)] for _ in range(4))
     states = []
@@ -71,7 +72,7 @@ def trace(copilot: AdaptiveCSACopilot, task: Task, pilot_name: str, eps: float, 
         user = pilot.act(obs)
         live = np.flatnonzero(~done)
         action = user.copy()
-        action[live] = copilot.act(obs["observation"][live], user[live], 1.0)
+        action[live] = copilot.act(obs["observation"][live], user[live], 1.0, rows=live)
         choice = copilot.last_choice
         t = true_noise(copilot.csa, user[live], expert[live])
         # a row returned as restored (`explained_by_restoration`): lengthened, then alpha 0

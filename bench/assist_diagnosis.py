@@ -47,6 +47,7 @@ def episodes(task, pilot_name: str, copilot: Copilot, alpha: float, n: int, late
     pilot = make_pilot(pilot_name, task.make_expert(), task.eps[pilot_name], spec.action_low, spec.action_high)
     obs = env.reset(block_seeds("report", 0, 0, n))
     pilot.reset(n, 0)
+    copilot.reset(n)
     done = np.zeros(n, bool)
     grasped = np.zeros(n, bool)
     closest = np.full(n, np.inf)
@@ -57,7 +58,7 @@ def episodes(task, pilot_name: str, copilot: Copilot, alpha: float, n: int, late
         action = user.copy()
         live = ~done
         if alpha > 0:
-            action[live] = copilot.act(obs["observation"][live], user[live], alpha)
+            action[live] = copilot.act(obs["observation"][live], user[live], alpha, rows=np.flatnonzero(live))
         flips += int((np.sign(action[live, GRIPPER]) != np.sign(user[live, GRIPPER])).sum())
         steps += int(live.sum())
         if t >= late_step and live.any():

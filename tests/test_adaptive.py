@@ -640,3 +640,97 @@ def test_the_rule_parses_and_checks_without_torch():
             "print('torch' in sys.modules)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False", done.stdout + done.stderr
+
+
+MEMORY = AdaptiveRule(error_memory=0.5)  # the rule with the error memory (`ERROR_MEMORY`, off in the method)
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+def test_the_error_memory_starts_each_episode_as_the_rule_without_it_and_is_deterministic_for_a_history(csa, dagger):
+    remembering, plain = AdaptiveCSACopilot(csa[dagger], MEMORY), AdaptiveCSACopilot(csa[dagger])
+    s, a = batch(16, seed=3)
+    remembering.reset(16)
+    np.testing.assert_array_equal(remembering.act(s, a, 1.0), plain.act(s, a, 1.0))  # no last displacement yet
+    history = [batch(16, seed=k) for k in (4, 5, 6)]
+    first = [remembering.act(hs, ha, 1.0) for hs, ha in history]
+    remembering.reset(16)
+    remembering.act(s, a, 1.0)
+    again = [remembering.act(hs, ha, 1.0) for hs, ha in history]
+    for x, y in zip(first, again):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_persistent_displacement_is_read_as_the_students_error_and_assisted_less(csa):
+    """The same displacement step after step is what the student's own error looks like (smooth along an episode), not a
+    pilot's noise (drawn afresh each step): the noise left, and so alpha, falls towards 0 and stays in [0, cap]."""
+    copilot = AdaptiveCSACopilot(csa[False], AdaptiveRule(error_memory=0.5, restore_max=1.0))
+    s, a = batch(32, seed=7, scale=1.0)
+    copilot.reset(32)
+    alphas, noise = [], []
+    for _ in range(8):
+        copilot.act(s, a, 1.0)
+        alphas.append(copilot.last_choice.alpha.clone())
+        noise.append(copilot.last_choice.sigma_hat.clone())
+    assert alphas[0].max() > 0
+    for before, after in zip(noise, noise[1:]):
+        assert (after <= before + 1e-6).all()
+    assert (alphas[-1] <= alphas[0]).all() and alphas[-1].sum() < alphas[0].sum()
+    assert ((alphas[-1] >= 0) & (alphas[-1] <= 1)).all()
+
+
+def test_white_displacements_keep_the_noise_estimate_of_the_rule_without_memory(csa):
+    """A pilot whose noise is fresh each step: the lag-1 products average out, so the memory takes little away."""
+    copilot, plain = AdaptiveCSACopilot(csa[False], AdaptiveRule(error_memory=0.5, restore_max=1.0)), AdaptiveCSACopilot(csa[False], NO_RESTORE)
+    s, _ = batch(256, seed=8)
+    rng = np.random.default_rng(9)
+    copilot.reset(256)
+    ratios = []
+    for _ in range(6):
+        a = rng.uniform(-1, 1, size=(256, 2)).astype(np.float32)
+        copilot.act(s, a, 1.0)
+        plain.act(s, a, 1.0)
+        ratios.append(float(copilot.last_choice.sigma_hat.mean() / plain.last_choice.sigma_hat.mean()))
+    assert min(ratios) > 0.8 and ratios[0] == 1.0
+
+
+def test_the_error_memory_follows_each_episode_through_its_rows(csa):
+    """Acting on some episodes (`rows=`, a rollout's live ones) remembers each episode's own history: the same as acting on
+    every episode and keeping those rows."""
+    whole, split = AdaptiveCSACopilot(csa[False], MEMORY), AdaptiveCSACopilot(csa[False], MEMORY)
+    steps = [batch(8, seed=k) for k in range(10, 14)]
+    whole.reset(8)
+    split.reset(8)
+    odd, even = np.arange(1, 8, 2), np.arange(0, 8, 2)
+    for s, a in steps:
+        expected = whole.act(s, a, 1.0)
+        np.testing.assert_allclose(split.act(s[odd], a[odd], 1.0, rows=odd), expected[odd], atol=1e-6)
+        np.testing.assert_allclose(split.act(s[even], a[even], 1.0, rows=even), expected[even], atol=1e-6)
+
+
+def test_the_error_memory_asks_for_a_reset_that_fits_the_batch(csa):
+    copilot = AdaptiveCSACopilot(csa[False], MEMORY)
+    s, a = batch(4, seed=15)
+    copilot.act(s, a, 1.0)  # never reset: one stream of episodes in these 4 rows (a control loop)
+    with pytest.raises(ValueError, match=r"copilot.reset\(num_episodes\)"):
+        copilot.act(*batch(6, seed=16), 1.0)
+    with pytest.raises(ValueError, match="rows"):
+        copilot.act(s, a, 1.0, rows=[0, 1, 2, 9])
+    with pytest.raises(ValueError, match="integer >= 1"):
+        copilot.reset(0)
+    with pytest.raises(ValueError, match=r"error_memory must be a number in \[0, 1\)"):
+        AdaptiveRule(error_memory=1.0)
+    constant = AdaptiveCSACopilot(csa[False], AdaptiveRule(error_memory=0.5, alpha_min=0.3, alpha_max=0.3))
+    assert constant.memory is None  # a constant rule makes no probe: the fixed copilot, memory or not
+    np.testing.assert_array_equal(constant.act(s, a, 1.0), csa[False].act(s, a, 0.3))
+
+
+def test_the_export_refuses_a_rule_with_an_error_memory_and_the_runtime_a_table_with_one(csa, tmp_path):
+    from csa_lightning.deploy.export import export_copilot
+
+    with pytest.raises(ValueError, match="error_memory=0"):
+        export_copilot(csa[False], tmp_path / "m.onnx", rule=MEMORY)
+    assert not (tmp_path / "m.onnx").exists()
+    meta = json.loads(json.dumps(AdaptiveCSACopilot(csa[False]).table()))
+    meta["rule"]["error_memory"] = 0.5
+    with pytest.raises(ValueError, match="error memory"):
+        AdaptiveTable.from_metadata(meta, 2)

@@ -120,6 +120,19 @@ PROBE_LENGTHEN = True
 # after those runs, on this reading of them, so their reported episodes were used twice; 2 (half-way) was not tuned.
 # 1: every row (0b1e4bc).
 PROBE_LENGTHEN_ROOM = 2.0
+# The error memory (`ErrorMemory`, in `copilots/adaptive.py`): sigma_hat holds the student's own error at the state as well
+# as the pilot's noise, and the two differ in time: a pilot's noise (noised, noisy) is drawn afresh each step, while the
+# student's error at s moves with s, smoothly along an episode. So the lag-1 product of consecutive displacements,
+# d_t . d_(t-1) (the scaled units of sigma_hat^2), estimates the student's squared error at the row's state, and the rule
+# reads sigma_noise = sqrt(max(sigma_hat^2 - e2, 0)), e2 the product's average over the episode so far with weight
+# ERROR_MEMORY on the past (an exponential moving average; 0: off, the rule without it). It costs no call: the copilot
+# keeps the last displacement of each episode (`Copilot.reset` at each episode's start). Why: on the longer-trained
+# charger's noised pilot (30 traced episodes, csa-adaptive) the probe's own error was 2-4x the pilot's noise on the steps
+# assisted above 0.2 and its lag-1 autocorrelation 0.55-0.94 per dim (the noise's 0.00-0.02, 0.29 on the clipped
+# gripper); the lag-1 product of displacements correlates 0.92 with the probe's squared error, and an oracle that
+# removes the error halved the action shift (log, end of section 2). 0.5 was set before any run, not tuned; off in the
+# method until a study at the paper's protocol (log, "The error memory"). Not exported yet (`export` refuses it).
+ERROR_MEMORY = 0.0
 
 
 @dataclass(frozen=True)
@@ -147,6 +160,8 @@ class AdaptiveRule:
     probe_lengthen: bool = PROBE_LENGTHEN
     # the lengthened probe lengthens only rows whose every component times this stays in range (`PROBE_LENGTHEN_ROOM`); 1: all
     probe_lengthen_room: float = PROBE_LENGTHEN_ROOM
+    # the weight on the past of the lag-1 displacement product, the student's own squared error (`ERROR_MEMORY`); 0: off
+    error_memory: float = ERROR_MEMORY
 
     def __post_init__(self) -> None:
         for name in ("probe_intent", "probe_lengthen"):
@@ -180,6 +195,8 @@ class AdaptiveRule:
         if isinstance(self.probe_lengthen_room, bool) or not isinstance(self.probe_lengthen_room, (int, float)) or not (
                 math.isfinite(self.probe_lengthen_room) and self.probe_lengthen_room >= 1.0):
             raise ValueError(f"AdaptiveRule.probe_lengthen_room must be a finite number >= 1 (1: every row), got {self.probe_lengthen_room!r}")
+        if isinstance(self.error_memory, bool) or not isinstance(self.error_memory, (int, float)) or not 0.0 <= self.error_memory < 1.0:
+            raise ValueError(f"AdaptiveRule.error_memory must be a number in [0, 1) (0: off), got {self.error_memory!r}")
         if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, int) or not 2 <= self.grid_levels <= 30:
             raise ValueError(f"AdaptiveRule.grid_levels must be an integer in [2, 30] (CSACopilot caches 32 alphas: "
                              f"the levels, the probe and the cap), got {self.grid_levels!r}")
@@ -232,6 +249,12 @@ class AdaptiveRule:
         return self.alpha_min == self.alpha_max
 
     @property
+    def remembers(self) -> bool:
+        """Whether the rule keeps each episode's last displacement (`ERROR_MEMORY`): the copilot then needs `reset` at the
+        start of each batch of episodes. A constant rule makes no probe and remembers nothing."""
+        return self.error_memory > 0.0 and not self.is_constant
+
+    @property
     def lengthens_probe(self) -> bool:
         """Whether a CSA-dagger probe reads the intent of a_u lengthened restore_max times (`PROBE_LENGTHEN`): only under
         a_u's intent (probe_intent), with restoration on (restore_max > 1) and a probe to make (not constant)."""
@@ -281,5 +304,5 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
-__all__ = ["ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
+__all__ = ["ERROR_MEMORY", "ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
            "RESTORE_MAX", "AdaptiveRule", "effective_gain", "probe_error_at", "recorded_probe_error"]

@@ -75,6 +75,7 @@ class Copilot(ABC):
     state_dim: int
     action_dim: int
     device: torch.device = torch.device("cpu")
+    _episode_rows: Any = None  # `act`'s rows, for a copilot that remembers
 
     @abstractmethod
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor: ...
@@ -87,8 +88,16 @@ class Copilot(ABC):
         """Other network calls per `act` (the forward model of CSA-dagger)."""
         return 0
 
-    def act(self, state: ArrayLike, user_action: ArrayLike, alpha: float) -> ArrayLike:
-        """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it."""
+    def reset(self, num_rows: int) -> None:
+        """New episodes start in batch rows 0 .. num_rows - 1. A copilot that remembers across steps of an episode (the
+        adaptive rule's error memory) forgets them here; the others hold nothing, so for them this does nothing."""
+
+    def act(self, state: ArrayLike, user_action: ArrayLike, alpha: float, rows: Any = None) -> ArrayLike:
+        """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it.
+
+        `rows`: which episodes (of the `reset` batch) this call's rows belong to, when it acts on some of them (a
+        rollout's live episodes); default all, in order. Only a copilot that remembers reads it."""
+        self._episode_rows = rows
         if isinstance(user_action, np.ndarray):  # a rollout: numpy in, numpy out
             if isinstance(state, Tensor):
                 state = state.detach().cpu().numpy()

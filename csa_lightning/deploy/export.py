@@ -336,6 +336,9 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
         raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
     if alpha is not None and rule is not None:
         raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
+    if rule is not None and rule.remembers:
+        raise ValueError(f"the adaptive rule's error memory (error_memory={rule.error_memory}) keeps each episode's last displacement, "
+                         "which the torch-free runtime does not do yet: export with --adaptive_rule error_memory=0 (the method's rule)")
     probe = probe_input(copilot, rule)  # one graph for the probe and the CSA-dagger calls
     model = to_onnx(copilot, opset, alpha, probe)
     check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha, probe=probe)

@@ -52,6 +52,8 @@ def rollout(env: BatchedEnv, pilot: Pilot, copilot: Copilot | None, alpha: float
     cpu0, wall0 = time.process_time(), time.perf_counter()
     obs = env.reset(seeds)
     pilot.reset(n, pilot_seed)
+    if copilot is not None:
+        copilot.reset(n)
     done = np.zeros(n, dtype=bool)
     returns = np.zeros(n)
     lengths = np.zeros(n, dtype=np.int64)
@@ -65,7 +67,7 @@ def rollout(env: BatchedEnv, pilot: Pilot, copilot: Copilot | None, alpha: float
             live = ~done
             action = user.copy()
             t0 = time.perf_counter()
-            action[live] = copilot.act(obs["observation"][live], user[live], alpha)
+            action[live] = copilot.act(obs["observation"][live], user[live], alpha, rows=np.flatnonzero(live))
             copilot_seconds += time.perf_counter() - t0
             calls += 1
         if not np.isfinite(action).all():

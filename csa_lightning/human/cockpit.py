@@ -96,6 +96,8 @@ class Cockpit:
         self.next_k += 1
         self.seeds.append(seed)
         self.obs, info = self.env.reset(seed=seed)
+        if self.copilot is not None:  # a copilot that remembers within an episode (the adaptive error memory) forgets
+            self.copilot.reset(1)
         self.recorder.start_episode(seed, self.obs["goal"], info.get("pad_chunk"), t)
         if not self._started:  # the schedule's first entry: what the session started with
             self.recorder.control(self.alpha, self.copilot_on, t, "start")

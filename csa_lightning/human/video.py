@@ -105,6 +105,8 @@ def rollout_frames(env: "BatchedEnv", pilot: "Pilot", copilot: "Copilot | None",
     lander = env.envs[0]
     obs = env.reset([seed])
     pilot.reset(1, pilot_seed)
+    if copilot is not None:
+        copilot.reset(1)
     frames: list[np.ndarray] = []
     outcome = None
     for t in range(int(max_steps)):

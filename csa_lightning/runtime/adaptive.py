@@ -95,6 +95,9 @@ class AdaptiveTable:
                 or (table.restores and any(b is None or b.shape != (action_dim,) or not np.isfinite(b).all()
                                            for b in (table.action_min, table.action_max)))):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
+        if float(table.rule.get("error_memory", 0.0)) != 0.0:  # `export` refuses it: a file that holds one was edited
+            raise ValueError(f"{source}'s adaptive rule has an error memory (error_memory {table.rule['error_memory']}), which this "
+                             "runtime does not apply: re-export it with `export --adaptive --adaptive_rule error_memory=0`")
         return table
 
     def restore(self, user_action: np.ndarray, probe: np.ndarray) -> np.ndarray:

@@ -132,8 +132,12 @@ class OnnxCopilot:
     def sigma(self, alpha: float) -> float:
         return alpha_to_sigma(alpha, self.sigma_min, self.sigma_max, self.rho)
 
-    def act(self, state: Any, user_action: np.ndarray, alpha: float) -> np.ndarray:
-        """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it."""
+    def reset(self, num_rows: int) -> None:
+        """New episodes (the `Copilot.reset` contract): an exported copilot remembers nothing across steps."""
+
+    def act(self, state: Any, user_action: np.ndarray, alpha: float, rows: Any = None) -> np.ndarray:
+        """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it (`rows`: the `Copilot.act`
+        contract's episode rows, unused here)."""
         return validation.guarded_act(self._run, state, user_action, alpha, self.state_dim, self.action_dim, self.name)
 
     def _run(self, state: np.ndarray, user_action: np.ndarray, alpha: float) -> np.ndarray:
