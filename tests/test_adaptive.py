@@ -724,13 +724,9 @@ def test_the_error_memory_asks_for_a_reset_that_fits_the_batch(csa):
     np.testing.assert_array_equal(constant.act(s, a, 1.0), csa[False].act(s, a, 0.3))
 
 
-def test_the_export_refuses_a_rule_with_an_error_memory_and_the_runtime_a_table_with_one(csa, tmp_path):
-    from csa_lightning.deploy.export import export_copilot
-
-    with pytest.raises(ValueError, match="error_memory=0"):
-        export_copilot(csa[False], tmp_path / "m.onnx", rule=MEMORY)
-    assert not (tmp_path / "m.onnx").exists()
-    meta = json.loads(json.dumps(AdaptiveCSACopilot(csa[False]).table()))
-    meta["rule"]["error_memory"] = 0.5
-    with pytest.raises(ValueError, match="error memory"):
+def test_the_runtime_refuses_a_table_whose_error_memory_is_out_of_range(csa):
+    meta = json.loads(json.dumps(AdaptiveCSACopilot(csa[False], MEMORY).table()))
+    assert AdaptiveTable.from_metadata(meta, 2).remembers
+    meta["rule"]["error_memory"] = 1.5
+    with pytest.raises(ValueError, match="error_memory 1.5"):
         AdaptiveTable.from_metadata(meta, 2)

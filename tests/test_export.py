@@ -281,13 +281,14 @@ def exported_adaptive(exported):
     root = Path(ckpts["student"]).parent
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
              "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx"), "plain_probe": str(root / "plain_probe.onnx"),
-             "own_intent": str(root / "own_intent.onnx")}
+             "own_intent": str(root / "own_intent.onnx"), "memory": str(root / "memory.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "restore_max=1", "--out", paths["no_restore"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_intent=0", "--out", paths["plain_probe"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_lengthen=0", "--out", paths["own_intent"]])
+    export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "error_memory=0.5", "--out", paths["memory"]])
     return ckpts, paths
 
 
@@ -324,6 +325,32 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
     one = np.stack([runtime.act(s, a, 1.0) for s, a in zip(state[:20], action[:20])])  # batch 1 takes the io_binding path
     np.testing.assert_allclose(one, runtime.act(state[:20], action[:20], 1.0), atol=1e-6)
     np.testing.assert_array_equal(runtime.act(state, action, 0.0), action)
+
+
+def test_the_exported_error_memory_follows_each_episode_as_the_torch_copilot_does(exported_adaptive):
+    """`error_memory`: after `reset`, step after step and on a shrinking set of live episodes (`rows=`), the runtime picks
+    the torch copilot's alphas and actions; and the memory is what moves them (a copilot without it picks others)."""
+    from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
+    from csa_lightning.copilots.adaptive_rule import AdaptiveRule
+
+    ckpts, paths = exported_adaptive
+    runtime, forgetful = OnnxCopilot(paths["memory"]), OnnxCopilot(paths["csa-adaptive"])
+    assert runtime.adaptive.remembers and not forgetful.adaptive.remembers
+    reference = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], rule=AdaptiveRule(error_memory=0.5))
+    stats, n = torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES
+    runtime.reset(n)
+    reference.reset(n)
+    state = sample_inputs(stats, n, seed=20)[0]
+    for k in range(4):
+        action = sample_inputs(stats, n, seed=21 + k)[1]
+        rows = np.arange(n) if k < 2 else np.arange(0, n, 2)  # half the episodes ended
+        out = runtime.act(state[rows], action[rows], 1.0, rows=rows)
+        expected = reference.act(state[rows], action[rows], 1.0, rows=rows)
+        same = runtime.last_alpha == reference.last_choice.alpha.numpy()
+        assert same.mean() >= 0.99, f"step {k}: {int((~same).sum())} rows at another level"
+        assert float(np.abs(out[same] - expected[same]).max()) <= ATOL
+    forgetful.act(state[rows], action[rows], 1.0)
+    assert (forgetful.last_alpha != runtime.last_alpha).any() and (runtime.last_alpha <= forgetful.last_alpha + 1e-12).mean() > 0.5
 
 
 def test_adaptive_export_carries_its_rule(exported_adaptive):

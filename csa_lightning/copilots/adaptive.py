@@ -43,7 +43,8 @@ the state's mode in the pilot's place); CSA-dagger, which keeps a_u's intent, is
 
 With the error memory (`AdaptiveRule.error_memory`, off in the method: `ERROR_MEMORY`), sigma_hat^2 first loses the
 student's own squared error at the state, estimated from time alone (`ErrorMemory`: the lag-1 product of an episode's
-consecutive displacements, since a pilot's noise is drawn afresh each step and the student's error moves with the state).
+consecutive displacements, since a pilot's noise is drawn afresh each step and the student's error moves with the state;
+its one home is the torch-free runtime's, which the export applies too).
 The copilot then keeps each episode's last displacement: `reset(num_episodes)` at the start of each batch of episodes,
 and `act(..., rows=)` when acting on some of them; its output is deterministic for a given history since the reset.
 
@@ -67,7 +68,6 @@ import math
 import os
 from typing import Any, NamedTuple
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -76,6 +76,7 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule, effective_gain, r
 from csa_lightning.copilots.base import Copilot
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.diffusion import edm
+from csa_lightning.runtime.adaptive import ErrorMemory, without_own_error
 
 
 def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
@@ -159,47 +160,6 @@ class AlphaChoice(NamedTuple):
     restored: Tensor | None = None
 
 
-class ErrorMemory:
-    """Each episode's estimate of the student's own squared error at its state, from the lag-1 product of consecutive
-    displacements (`AdaptiveRule.error_memory`, `ERROR_MEMORY`: the pilot's noise is white, the student's error is smooth
-    along an episode). e2_t = beta * e2_(t-1) + (1 - beta) * d_t . d_(t-1), 0 on an episode's first step; d in the scaled
-    units of sigma_hat. Deterministic for a given history of inputs since the last `reset`."""
-
-    def __init__(self, beta: float) -> None:
-        self.beta = beta
-        self.size = 0
-        self._last: Tensor | None = None  # [N, A]: each episode's last displacement
-        self._e2: Tensor | None = None  # [N]
-        self._seen: Tensor | None = None  # [N] bool: has a last displacement
-
-    def reset(self, num_rows: int, action_dim: int, device: torch.device) -> None:
-        if isinstance(num_rows, bool) or not isinstance(num_rows, (int, np.integer)) or num_rows < 1:
-            raise ValueError(f"reset takes the number of episodes (an integer >= 1), got {num_rows!r}")
-        self.size = int(num_rows)
-        self._last = torch.zeros(self.size, action_dim, device=device)
-        self._e2 = torch.zeros(self.size, device=device)
-        self._seen = torch.zeros(self.size, dtype=torch.bool, device=device)
-
-    def update(self, displacement: Tensor, rows: Any) -> Tensor:
-        """e2 [B] of the episodes `rows` (None: 0 .. B-1), given their displacements [B, A]; remembers them."""
-        batch = displacement.shape[0]
-        if self.size == 0 and rows is None:  # a copilot never reset: one stream of episodes in its batch's rows (a control loop)
-            self.reset(batch, displacement.shape[1], displacement.device)
-        index = torch.arange(batch, device=displacement.device) if rows is None else torch.as_tensor(
-            np.asarray(rows, dtype=np.int64).reshape(-1), device=displacement.device)
-        if index.shape[0] != batch or (batch and (int(index.min()) < 0 or int(index.max()) >= self.size)):
-            raise ValueError(f"the error memory holds {self.size} episode(s) and this act has {batch} row(s) (rows "
-                             f"{None if rows is None else np.asarray(rows).tolist()}): call copilot.reset(num_episodes) at the start "
-                             "of each batch of episodes, and pass act(..., rows=) when acting on some of them")
-        d = displacement.float()
-        lag = (d * self._last[index]).sum(-1)
-        seen = self._seen[index]
-        e2 = torch.where(seen, self.beta * self._e2[index] + (1.0 - self.beta) * lag, torch.zeros_like(lag))
-        self._e2[index] = e2
-        self._last[index], self._seen[index] = d, True
-        return e2
-
-
 class AdaptiveCSACopilot(Copilot):
     """CSA (or CSA-dagger) with a per-row alpha from `AdaptiveRule`; `act`'s alpha is an upper bound.
 
@@ -249,8 +209,8 @@ class AdaptiveCSACopilot(Copilot):
         displacement = ((user_action if restored is None else restored) - probe) * self._scale
         sigma_hat = displacement.norm(dim=-1)  # `noise_level`, normalised
         if self.memory is not None:  # the pilot's noise alone: the student's own error at the state taken out (`ErrorMemory`)
-            e2 = self.memory.update(displacement, self._episode_rows).to(sigma_hat.dtype)
-            sigma_hat = torch.sqrt(torch.clamp(sigma_hat * sigma_hat - e2.clamp_min(0.0), min=0.0))
+            e2 = self.memory.update(displacement.cpu().numpy(), self._episode_rows)
+            sigma_hat = torch.from_numpy(without_own_error(sigma_hat.cpu().numpy(), e2)).to(sigma_hat)
         alpha = level_alpha(sigma_hat, self._thresholds, self._levels, cap)
         if restored is not None and rule.restore_explained > 0.0:  # a timid action, explained: returned as restored
             alpha = alpha.masked_fill(explained_by_restoration(user_action, restored, probe, rule), 0.0)
@@ -259,7 +219,7 @@ class AdaptiveCSACopilot(Copilot):
     def reset(self, num_rows: int) -> None:
         """New episodes in rows 0 .. num_rows - 1: the error memory (`AdaptiveRule.error_memory`) forgets; without it, nothing."""
         if self.memory is not None:
-            self.memory.reset(num_rows, self.action_dim, self.device)
+            self.memory.reset(num_rows, self.action_dim)
 
     def _act(self, state: Tensor, user_action: Tensor, alpha: float) -> Tensor:
         # CSA-dagger: the probe's intent is the lengthened a_u's (`probe_lengthen`, the method's), and the chosen level's

@@ -120,7 +120,7 @@ PROBE_LENGTHEN = True
 # after those runs, on this reading of them, so their reported episodes were used twice; 2 (half-way) was not tuned.
 # 1: every row (0b1e4bc).
 PROBE_LENGTHEN_ROOM = 2.0
-# The error memory (`ErrorMemory`, in `copilots/adaptive.py`): sigma_hat holds the student's own error at the state as well
+# The error memory (`ErrorMemory`, in `runtime/adaptive.py`): sigma_hat holds the student's own error at the state as well
 # as the pilot's noise, and the two differ in time: a pilot's noise (noised, noisy) is drawn afresh each step, while the
 # student's error at s moves with s, smoothly along an episode. So the lag-1 product of consecutive displacements,
 # d_t . d_(t-1) (the scaled units of sigma_hat^2), estimates the student's squared error at the row's state, and the rule
@@ -131,7 +131,8 @@ PROBE_LENGTHEN_ROOM = 2.0
 # assisted above 0.2 and its lag-1 autocorrelation 0.55-0.94 per dim (the noise's 0.00-0.02, 0.29 on the clipped
 # gripper); the lag-1 product of displacements correlates 0.92 with the probe's squared error, and an oracle that
 # removes the error halved the action shift (log, end of section 2). 0.5 was set before any run, not tuned; off in the
-# method until a study at the paper's protocol (log, "The error memory"). Not exported yet (`export` refuses it).
+# method until a study at the paper's protocol (log, "The error memory"). `export --adaptive` carries it (the torch-free
+# runtime keeps the same memory, `runtime.adaptive.ErrorMemory`).
 ERROR_MEMORY = 0.0
 
 

@@ -60,7 +60,7 @@ from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
 from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_error
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
-from csa_lightning.runtime.adaptive import AdaptiveTable, adaptive_act
+from csa_lightning.runtime.adaptive import AdaptiveTable, ErrorMemory, adaptive_act
 from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, INTENT_ACTION, INTENT_GATE, METADATA_PREFIX
 from csa_lightning.versions import library_versions
 
@@ -267,11 +267,20 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
                   INTENT_ACTION: lambda s, a, alpha: call(s, a, alpha, intent_action=table.probe_intent_action(a))}.get(probe)
 
     state, action = sample_inputs(csa.normalizer.stats(), samples, seed=13)
+    # a rule with the error memory: each cap's check is the second step of `samples` episodes, the first (another
+    # action at the same states) filling both memories
+    first = sample_inputs(csa.normalizer.stats(), samples, seed=15)[1] if table.remembers else None
+    memory = ErrorMemory(table.rule["error_memory"]) if table.remembers else None
     errors, disagree = {}, {}
     for cap in ADAPTIVE_CHECK_CAPS:
+        if memory is not None:
+            adaptive.reset(samples)
+            memory.reset(samples, adaptive.action_dim)
+            adaptive.act(state, first, cap)
+            adaptive_act(call, table, state, first, cap, probe_call, memory)
         reference = adaptive.act(state, action, cap)
         expected = adaptive.last_choice.alpha.numpy()
-        out, chosen = adaptive_act(call, table, state, action, cap, probe_call)
+        out, chosen = adaptive_act(call, table, state, action, cap, probe_call, memory)
         same = chosen == expected
         disagree[f"{cap:g}"] = int((~same).sum())
         errors[f"{cap:g}"] = float(np.abs(out[same] - reference[same]).max()) if same.any() else 0.0
@@ -336,9 +345,6 @@ def export_copilot(copilot: CSACopilot, out: str | os.PathLike, opset: int | Non
         raise ValueError(f"alpha must be in (0, 1] for a fixed-alpha export (alpha = 0 is the identity), got {alpha}")
     if alpha is not None and rule is not None:
         raise ValueError("an adaptive copilot picks alpha per step, so it cannot be exported for one alpha: drop --alpha or --adaptive")
-    if rule is not None and rule.remembers:
-        raise ValueError(f"the adaptive rule's error memory (error_memory={rule.error_memory}) keeps each episode's last displacement, "
-                         "which the torch-free runtime does not do yet: export with --adaptive_rule error_memory=0 (the method's rule)")
     probe = probe_input(copilot, rule)  # one graph for the probe and the CSA-dagger calls
     model = to_onnx(copilot, opset, alpha, probe)
     check = check_export(model.SerializeToString(), copilot, copilot.normalizer.stats(), atol, alpha, probe=probe)

@@ -5,6 +5,7 @@ sigma(probe_alpha), the rule's magnitude restoration where it is on (`restore_ma
 the probe lengthened onto it, within the data's action range), sigma_hat = ||(a_u - a_probe) * scale||_2 per row
 (the normalised RMS displacement, `noise_level`, of the restored action), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`;
 0 for a row that restoration explains, `restore_explained`), then one call per distinct level (level 0: a copy of a_u; the probe level: the probe's output).
+With the rule's error memory (`ErrorMemory`, whose one home this is), sigma_hat first loses the student's own error.
 
 The lookup (thresholds, levels) and the per-dimension scale are not recomputed here: the export writes
 the torch copilot's own (`AdaptiveCSACopilot.table`) into the metadata (`csa.adaptive`), so the rule
@@ -21,6 +22,53 @@ import numpy as np
 
 # (state [B, S], user_action [B, A], alpha) -> action [B, A]: one call of the exported graph
 GraphCall = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
+
+
+class ErrorMemory:
+    """Each episode's estimate of the student's own squared error at its state (`AdaptiveRule.error_memory`, its comment
+    `ERROR_MEMORY`: the pilot's noise is drawn afresh each step, the student's error moves smoothly with the state), from
+    the lag-1 product of consecutive displacements: e2_t = beta e2_(t-1) + (1 - beta) d_t . d_(t-1), 0 on an episode's
+    first step, d in the scaled units of sigma_hat. The torch copilot and the exported one both keep theirs here, so the
+    rule has one home. Deterministic for a given history of inputs since the last `reset`."""
+
+    def __init__(self, beta: float) -> None:
+        self.beta = float(beta)
+        self.size = 0
+        self._last = np.zeros((0, 0), np.float32)  # [N, A]: each episode's last displacement
+        self._e2 = np.zeros(0, np.float32)  # [N]
+        self._seen = np.zeros(0, bool)  # [N]: has a last displacement
+
+    def reset(self, num_rows: int, action_dim: int) -> None:
+        """New episodes in rows 0 .. num_rows - 1."""
+        if isinstance(num_rows, bool) or not isinstance(num_rows, (int, np.integer)) or num_rows < 1:
+            raise ValueError(f"reset takes the number of episodes (an integer >= 1), got {num_rows!r}")
+        self.size = int(num_rows)
+        self._last = np.zeros((self.size, action_dim), np.float32)
+        self._e2 = np.zeros(self.size, np.float32)
+        self._seen = np.zeros(self.size, bool)
+
+    def update(self, displacement: np.ndarray, rows: Any = None) -> np.ndarray:
+        """e2 [B] (float32) of the episodes `rows` (None: 0 .. B - 1), given their displacements [B, A]; remembers them.
+        A memory never reset takes its first batch as one stream of episodes in those rows (a control loop)."""
+        batch = displacement.shape[0]
+        if self.size == 0 and rows is None:
+            self.reset(batch, displacement.shape[1])
+        index = np.arange(batch) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+        if index.shape[0] != batch or (batch and (index.min() < 0 or index.max() >= self.size)):
+            raise ValueError(f"the error memory holds {self.size} episode(s) and this act has {batch} row(s) (rows "
+                             f"{None if rows is None else index.tolist()}): call copilot.reset(num_episodes) at the start of each "
+                             "batch of episodes, and pass act(..., rows=) when acting on some of them")
+        d = np.asarray(displacement, np.float32)
+        lag = (d * self._last[index]).sum(-1, dtype=np.float32)
+        seen = self._seen[index]
+        e2 = np.where(seen, np.float32(self.beta) * self._e2[index] + np.float32(1.0 - self.beta) * lag, np.float32(0.0)).astype(np.float32)
+        self._e2[index], self._last[index], self._seen[index] = e2, d, True
+        return e2
+
+
+def without_own_error(sigma_hat: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """sigma_noise = sqrt(max(sigma_hat^2 - max(e2, 0), 0)): the noise level left once the student's own error is out."""
+    return np.sqrt(np.maximum(sigma_hat * sigma_hat - np.maximum(e2, 0.0), 0.0)).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -71,6 +119,11 @@ class AdaptiveTable:
         return np.maximum(np.minimum(action, self.action_max), self.action_min)
 
     @property
+    def remembers(self) -> bool:
+        """Whether the rule keeps each episode's last displacement (`AdaptiveRule.remembers`; exports before it have none)."""
+        return float(self.rule.get("error_memory", 0.0)) > 0.0 and not self.constant
+
+    @property
     def constant(self) -> bool:
         """The rule's constant form (alpha_min == alpha_max): no probe, every row at min(that alpha, cap)."""
         return self.rule.get("alpha_min") == self.rule.get("alpha_max")
@@ -95,9 +148,9 @@ class AdaptiveTable:
                 or (table.restores and any(b is None or b.shape != (action_dim,) or not np.isfinite(b).all()
                                            for b in (table.action_min, table.action_max)))):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
-        if float(table.rule.get("error_memory", 0.0)) != 0.0:  # `export` refuses it: a file that holds one was edited
-            raise ValueError(f"{source}'s adaptive rule has an error memory (error_memory {table.rule['error_memory']}), which this "
-                             "runtime does not apply: re-export it with `export --adaptive --adaptive_rule error_memory=0`")
+        memory = table.rule.get("error_memory", 0.0)
+        if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not 0.0 <= memory < 1.0:
+            raise ValueError(f"{source} has an inconsistent csa.adaptive table (error_memory {memory!r}): re-export it with `export --adaptive`")
         return table
 
     def restore(self, user_action: np.ndarray, probe: np.ndarray) -> np.ndarray:
@@ -110,10 +163,15 @@ class AdaptiveTable:
         k = np.where(aligned, k, np.float32(1.0))
         return self._within_range(user_action * k[:, None])
 
-    def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float, original: np.ndarray | None = None) -> np.ndarray:
+    def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float, original: np.ndarray | None = None,
+               memory: ErrorMemory | None = None, rows: Any = None) -> np.ndarray:
         """alpha [B] (float64) of each row (`AdaptiveCSACopilot.choose_alpha` after its probe call); `user_action`:
-        the restored action where the rule restores, `original` then the action before it (for `restore_explained`)."""
-        sigma_hat = np.sqrt(np.square((user_action - probe) * self.scale).sum(axis=-1, dtype=np.float32))
+        the restored action where the rule restores, `original` then the action before it (for `restore_explained`);
+        `memory` (with the episodes' `rows`): the rule's error memory, where it remembers."""
+        displacement = (user_action - probe) * self.scale
+        sigma_hat = np.sqrt(np.square(displacement).sum(axis=-1, dtype=np.float32))
+        if memory is not None:
+            sigma_hat = without_own_error(sigma_hat, memory.update(displacement, rows))
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
         alpha = np.minimum(alpha, cap) if cap < 1.0 else alpha
         explained = float(self.rule.get("restore_explained", 0.0))
@@ -126,20 +184,21 @@ class AdaptiveTable:
 
 
 def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_action: np.ndarray, cap: float,
-                 probe_call: GraphCall | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 probe_call: GraphCall | None = None, memory: ErrorMemory | None = None, rows: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """(action [B, A], alpha [B]) for validated float32 inputs: the probe call (none for a constant rule), then one
     call per distinct level; the result never shares memory with `user_action` (level 0 returns a copy).
     `probe_call`: the graph call the probe runs when it is not `call` (CSA-dagger's plain probe, `AdaptiveTable.plain_probe`,
-    or its lengthened one, `AdaptiveTable.lengthened_probe`)."""
+    or its lengthened one, `AdaptiveTable.lengthened_probe`). `memory`, `rows`: the error memory of a rule that
+    remembers (`AdaptiveTable.remembers`) and the episodes this call's rows belong to."""
     if table.constant:
         probe, alpha = None, np.full(user_action.shape[0], min(float(table.levels[0]), cap))
     else:
         probe = (call if probe_call is None else probe_call)(state, user_action, table.probe_alpha)
         if table.restores:  # CSA denoises the restored action; the probe (of a_u) is not its output
             original, user_action = user_action, table.restore(user_action, probe)
-            alpha, probe = table.choose(user_action, probe, cap, original), None
+            alpha, probe = table.choose(user_action, probe, cap, original, memory, rows), None
         else:
-            alpha = table.choose(user_action, probe, cap)
+            alpha = table.choose(user_action, probe, cap, memory=memory, rows=rows)
         if probe_call is not None:  # another call's output (another student, another intent): never a level's
             probe = None
 
@@ -162,4 +221,4 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
     return out, alpha
 
 
-__all__ = ["AdaptiveTable", "GraphCall", "adaptive_act"]
+__all__ = ["AdaptiveTable", "ErrorMemory", "GraphCall", "adaptive_act", "without_own_error"]
