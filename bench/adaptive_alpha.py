@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/adaptive_alpha.py --student runs/lander/student/checkpoints/best.ckpt
     .venv/bin/python bench/adaptive_alpha.py --config conf/peg.yaml --student runs/peg/student/checkpoints/best.ckpt
+    .venv/bin/python bench/adaptive_alpha.py --student ... --adaptive_rule error_memory=0.5   # another rule's trace
     .venv/bin/python bench/adaptive_alpha.py --student ... --probe-check      # the probe-level diagnostic
     .venv/bin/python bench/adaptive_alpha.py --student ... --gain-check 0.25,0.5,1   # where GAIN came from
 
@@ -230,6 +231,8 @@ def main() -> None:
     p.add_argument("--rule-check", default=None, help="rules to compare on the selection seeds, ';'-separated AdaptiveRule "
                                                       "overrides, e.g. 'gain=0.5;alpha_min=0.2;gain=1' (an empty one: the default)")
     p.add_argument("--pilots", default=None, help="comma-separated pilots for --rule-check (default: all of the task's)")
+    p.add_argument("--adaptive_rule", default=None, help="overrides of the traced rule, as evaluate's (e.g. error_memory=0.5; "
+                                                         "default: the method's rule)")
     p.add_argument("--probe-error", type=float, default=None,
                    help="the student's probe error for --rule-check rules with error_reference (default: the checkpoint's csa.probe_error)")
     args = p.parse_args()
@@ -246,7 +249,8 @@ def main() -> None:
     if args.probe_check:
         print(json.dumps(probe_check(CSACopilot.from_checkpoint(args.student), task, 8, 200), indent=1))
         return
-    adaptive = AdaptiveCSACopilot.from_checkpoint(args.student, dagger=args.dagger)
+    adaptive = AdaptiveCSACopilot.from_checkpoint(args.student, dagger=args.dagger,
+                                                  rule=AdaptiveRule.from_settings(AdaptiveRule.parse_overrides(args.adaptive_rule)))
     traces = {}
     for name, eps in task.eps.items():
         traces[name] = {"eps": eps, **trace(adaptive, task, name, eps, args.episodes)}
@@ -259,6 +263,7 @@ def main() -> None:
         "plot": args.out,
         "alpha_mean_per_pilot": {k: float(np.mean([x for ep in tr["alpha"] for x in ep])) for k, tr in traces.items()},
         "copilot": adaptive.name,
+        "rule": adaptive.rule.to_dict(),
         "explained_share_per_pilot": {k: float(np.mean(sum(tr["explained"], []))) for k, tr in traces.items()},
         "alpha_quantiles_per_pilot": {k: np.quantile([x for ep in tr["alpha"] for x in ep], [0.1, 0.5, 0.9]).round(3).tolist() for k, tr in traces.items()},
         "sigma_hat_vs_true_corr": {k: float(np.corrcoef(sum(tr["sigma_hat"], []), sum(tr["true_noise"], []))[0, 1]) for k, tr in traces.items()},

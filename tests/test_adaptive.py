@@ -667,8 +667,8 @@ def test_a_persistent_displacement_is_read_as_the_students_error_and_assisted_le
     s, a = batch(32, seed=7, scale=1.0)
     copilot.reset(32)
     alphas, noise = [], []
-    for _ in range(8):
-        copilot.act(s, a, 1.0)
+    for k in range(8):
+        copilot.act(s, a + np.float32(1e-4 * k), 1.0)  # never the same action twice (a held one keeps the estimate)
         alphas.append(copilot.last_choice.alpha.clone())
         noise.append(copilot.last_choice.sigma_hat.clone())
     assert alphas[0].max() > 0
@@ -676,6 +676,22 @@ def test_a_persistent_displacement_is_read_as_the_students_error_and_assisted_le
         assert (after <= before + 1e-6).all()
     assert (alphas[-1] <= alphas[0]).all() and alphas[-1].sum() < alphas[0].sum()
     assert ((alphas[-1] >= 0) & (alphas[-1] <= 1)).all()
+
+
+def test_a_held_action_keeps_the_memorys_estimate(csa):
+    """A held action (a laggy pilot's repeat, a key held down) is the pilot's own persistent displacement, not the
+    student's: the estimate stays what it was before the hold, however long it lasts."""
+    copilot = AdaptiveCSACopilot(csa[False], AdaptiveRule(error_memory=0.5, restore_max=1.0))
+    s, a = batch(32, seed=17)
+    copilot.reset(32)
+    copilot.act(s, a, 1.0)
+    held = a + np.float32(1e-3)
+    noise = []
+    for _ in range(5):
+        copilot.act(s, held, 1.0)
+        noise.append(copilot.last_choice.sigma_hat.clone())
+    for later in noise[1:]:
+        assert torch.equal(later, noise[0])
 
 
 def test_white_displacements_keep_the_noise_estimate_of_the_rule_without_memory(csa):

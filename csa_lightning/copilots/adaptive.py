@@ -209,7 +209,7 @@ class AdaptiveCSACopilot(Copilot):
         displacement = ((user_action if restored is None else restored) - probe) * self._scale
         sigma_hat = displacement.norm(dim=-1)  # `noise_level`, normalised
         if self.memory is not None:  # the pilot's noise alone: the student's own error at the state taken out (`ErrorMemory`)
-            e2 = self.memory.update(displacement.cpu().numpy(), self._episode_rows)
+            e2 = self.memory.update(displacement.cpu().numpy(), user_action.cpu().numpy(), self._episode_rows)
             sigma_hat = torch.from_numpy(without_own_error(sigma_hat.cpu().numpy(), e2)).to(sigma_hat)
         alpha = level_alpha(sigma_hat, self._thresholds, self._levels, cap)
         if restored is not None and rule.restore_explained > 0.0:  # a timid action, explained: returned as restored

@@ -28,8 +28,10 @@ class ErrorMemory:
     """Each episode's estimate of the student's own squared error at its state (`AdaptiveRule.error_memory`, its comment
     `ERROR_MEMORY`: the pilot's noise is drawn afresh each step, the student's error moves smoothly with the state), from
     the lag-1 product of consecutive displacements: e2_t = beta e2_(t-1) + (1 - beta) d_t . d_(t-1), 0 on an episode's
-    first step, d in the scaled units of sigma_hat. The torch copilot and the exported one both keep theirs here, so the
-    rule has one home. Deterministic for a given history of inputs since the last `reset`."""
+    first step, d in the scaled units of sigma_hat. A held action (a_u equal to the episode's last one: a laggy pilot's
+    repeat, a key held down) keeps e2 as it was: its displacement is the pilot's own, persistent, and says nothing of the
+    student. The torch copilot and the exported one both keep theirs here, so the rule has one home. Deterministic for
+    a given history of inputs since the last `reset`."""
 
     def __init__(self, beta: float) -> None:
         self.beta = float(beta)
@@ -37,6 +39,7 @@ class ErrorMemory:
         self._last = np.zeros((0, 0), np.float32)  # [N, A]: each episode's last displacement
         self._e2 = np.zeros(0, np.float32)  # [N]
         self._seen = np.zeros(0, bool)  # [N]: has a last displacement
+        self._user = np.zeros((0, 0), np.float32)  # [N, A]: each episode's last user action (a held one keeps e2)
 
     def reset(self, num_rows: int, action_dim: int) -> None:
         """New episodes in rows 0 .. num_rows - 1."""
@@ -46,10 +49,12 @@ class ErrorMemory:
         self._last = np.zeros((self.size, action_dim), np.float32)
         self._e2 = np.zeros(self.size, np.float32)
         self._seen = np.zeros(self.size, bool)
+        self._user = np.zeros((self.size, action_dim), np.float32)
 
-    def update(self, displacement: np.ndarray, rows: Any = None) -> np.ndarray:
-        """e2 [B] (float32) of the episodes `rows` (None: 0 .. B - 1), given their displacements [B, A]; remembers them.
-        A memory never reset takes its first batch as one stream of episodes in those rows (a control loop)."""
+    def update(self, displacement: np.ndarray, user_action: np.ndarray, rows: Any = None) -> np.ndarray:
+        """e2 [B] (float32) of the episodes `rows` (None: 0 .. B - 1), given their displacements [B, A] and user actions
+        [B, A] (raw, before any restoration); remembers them. A memory never reset takes its first batch as one stream of
+        episodes in those rows (a control loop)."""
         batch = displacement.shape[0]
         if self.size == 0 and rows is None:
             self.reset(batch, displacement.shape[1])
@@ -58,11 +63,12 @@ class ErrorMemory:
             raise ValueError(f"the error memory holds {self.size} episode(s) and this act has {batch} row(s) (rows "
                              f"{None if rows is None else index.tolist()}): call copilot.reset(num_episodes) at the start of each "
                              "batch of episodes, and pass act(..., rows=) when acting on some of them")
-        d = np.asarray(displacement, np.float32)
+        d, user = np.asarray(displacement, np.float32), np.asarray(user_action, np.float32)
+        seen, before = self._seen[index], self._e2[index]
         lag = (d * self._last[index]).sum(-1, dtype=np.float32)
-        seen = self._seen[index]
-        e2 = np.where(seen, np.float32(self.beta) * self._e2[index] + np.float32(1.0 - self.beta) * lag, np.float32(0.0)).astype(np.float32)
-        self._e2[index], self._last[index], self._seen[index] = e2, d, True
+        e2 = np.where(seen, np.float32(self.beta) * before + np.float32(1.0 - self.beta) * lag, np.float32(0.0)).astype(np.float32)
+        e2 = np.where(seen & (user == self._user[index]).all(-1), before, e2)  # a held action: e2 as it was
+        self._e2[index], self._last[index], self._user[index], self._seen[index] = e2, d, user, True
         return e2
 
 
@@ -171,7 +177,7 @@ class AdaptiveTable:
         displacement = (user_action - probe) * self.scale
         sigma_hat = np.sqrt(np.square(displacement).sum(axis=-1, dtype=np.float32))
         if memory is not None:
-            sigma_hat = without_own_error(sigma_hat, memory.update(displacement, rows))
+            sigma_hat = without_own_error(sigma_hat, memory.update(displacement, user_action if original is None else original, rows))
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
         alpha = np.minimum(alpha, cap) if cap < 1.0 else alpha
         explained = float(self.rule.get("restore_explained", 0.0))
