@@ -130,9 +130,13 @@ PROBE_LENGTHEN_ROOM = 2.0
 # charger's noised pilot (30 traced episodes, csa-adaptive) the probe's own error was 2-4x the pilot's noise on the steps
 # assisted above 0.2 and its lag-1 autocorrelation 0.55-0.94 per dim (the noise's 0.00-0.02, 0.29 on the clipped
 # gripper); the lag-1 product of displacements correlates 0.92 with the probe's squared error, and an oracle that
-# removes the error halved the action shift (log, end of section 2). 0.5 was set before any run, not tuned; off in the
-# method until a study at the paper's protocol (log, "The error memory"). `export --adaptive` carries it (the torch-free
-# runtime keeps the same memory, `runtime.adaptive.ErrorMemory`).
+# removes the error halved the action shift (log, end of section 2). A held action (a_u equal to the episode's last one)
+# keeps e2 as it was: without that, the lander's laggy pilot (a repeat with probability 0.85) lost 30.7 / 36.3 points at
+# the paper's protocol (log, "The error memory"). 0.5 was set before any run, not tuned. Off in the method (0, an opt-in
+# study rule: `--adaptive_rule error_memory=0.5`) because with it the alpha is deterministic for a given history since
+# `reset`, not for a given input (the "must hold"), and a caller that never resets carries one batch's
+# displacements into the next; its cells at the paper's protocol are in the log. `export --adaptive` carries it (the
+# torch-free runtime keeps the same memory, `runtime.adaptive.ErrorMemory`).
 ERROR_MEMORY = 0.0
 
 
