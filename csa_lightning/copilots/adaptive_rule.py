@@ -133,10 +133,11 @@ PROBE_LENGTHEN_ROOM = 2.0
 # removes the error halved the action shift (log, end of section 2). A held action (a_u equal to the episode's last one)
 # keeps e2 as it was: without that, the lander's laggy pilot (a repeat with probability 0.85) lost 30.7 / 36.3 points at
 # the paper's protocol (log, "The error memory"). 0.5 was set before any run, not tuned. Off in the method (0, an opt-in
-# study rule: `--adaptive_rule error_memory=0.5`): at the paper's protocol on the lander, peg and charger_longer students
-# (24 cells) it lowered the action deviation in 22 and lifted 5 cells significantly, but cost the peg's dagger variant 2
-# (laggy -6.3, noised -3.7), and with it the alpha is deterministic for a given history since `reset`, not for a given
-# input (the "must hold"; a caller that never resets carries one batch's displacements into the next). `export --adaptive` carries it (the
+# study rule: `--adaptive_rule error_memory=0.5`): at the paper's protocol on the lander, peg, charger_long and
+# charger_longer students (32 cells) it lowered the action deviation in 28 and lifted 8 cells significantly, but cost 4
+# (peg dagger laggy -6.3 and noised -3.7, charger_long noised -5.7 / -7.0), and with it the alpha is deterministic for a
+# given history since `reset`, not for a given input (the "must hold"; a caller that never resets carries one
+# batch's displacements into the next). `export --adaptive` carries it (the
 # torch-free runtime keeps the same memory, `runtime.adaptive.ErrorMemory`).
 ERROR_MEMORY = 0.0
 
