@@ -330,6 +330,7 @@ def run(copilots, source, args, device, sync) -> dict[str, Any]:
     for _ in range(args.rounds):
         for name, impl, batch, copilot, alpha in cells:
             s, a = feeds[batch]
+            copilot.reset(batch)  # new episodes in this batch's rows: a rule with the error memory holds one per row
             if device.type == "cuda" and not hasattr(copilot, "session"):
                 s, a = torch.from_numpy(s).to(device), torch.from_numpy(a).to(device)
             samples[name, impl, batch] += sample_calls(lambda: copilot.act(s, a, alpha), args.repeats // args.rounds, args.warmup,

@@ -36,3 +36,17 @@ def test_gpu_check_exits_quickly_without_cuda(tmp_path):
     assert report["cuda"] is False and "reason" in report and "parts" not in report
     assert report["total_seconds"] < 30
     assert json.loads(done.stdout) == report
+
+
+def test_latency_times_the_error_memory_rule(tmp_path):
+    """bench/latency.py with a rule that remembers: each timed batch size starts new episodes (`Copilot.reset`), so the
+    memory sized for one batch is not handed another's rows (it raised before), and the JSON records the rule it timed."""
+    out = tmp_path / "latency.json"
+    done = run_bench("latency.py", "--budget", "0.05", "--rounds", "1", "--repeats", "50", "--warmup", "1", "--batch-sizes", "1", "4",
+                     "--no-onnx", "--no-diagnostics", "--adaptive_rule", "error_memory=0.5", "--out", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    copilots = json.loads(out.read_text())["copilots"]
+    for name in ("csa-adaptive", "csa-dagger-adaptive"):
+        assert copilots[name]["rule"]["error_memory"] == 0.5
+        for impl in copilots[name]["implementations"].values():
+            assert {"batch_1", "batch_4"} <= set(impl) and all(impl[b]["p50_ms"] > 0 for b in ("batch_1", "batch_4"))
