@@ -54,7 +54,8 @@ def test_sigma_to_alpha_inverts_alpha_to_sigma():
 
 
 @pytest.mark.parametrize("cap", [0.0, 0.3, 1.0])
-@pytest.mark.parametrize("rule", [AdaptiveRule(), AdaptiveRule(gain=2.0, alpha_min=0.1, alpha_max=0.6), AdaptiveRule(grid_levels=4)])
+@pytest.mark.parametrize("rule", [AdaptiveRule(), AdaptiveRule(gain=2.0, alpha_min=0.1, alpha_max=0.6), AdaptiveRule(grid_levels=4),
+                                  AdaptiveRule(assist_min=0.2), AdaptiveRule(assist_min=0.5, alpha_max=0.6)])
 def test_rule_alpha_stays_in_the_unit_interval_under_the_cap_and_grows_with_the_noise(cap, rule):
     sigma_hat = torch.tensor([0.0, 1e-4, 0.05, 0.3, 0.8, 2.0, 1e3, 1e30])
     for alpha in (rule_alpha(sigma_hat, rule, cap, *SCHEDULE), level_alpha(sigma_hat, *alpha_levels(rule, *SCHEDULE), cap)):
@@ -65,7 +66,8 @@ def test_rule_alpha_stays_in_the_unit_interval_under_the_cap_and_grows_with_the_
             assert alpha[0] == 0.0 and alpha[-1] == 1.0
 
 
-@pytest.mark.parametrize("rule", [AdaptiveRule(), AdaptiveRule(gain=2.0, alpha_min=0.1, alpha_max=0.6), AdaptiveRule(grid_levels=4)])
+@pytest.mark.parametrize("rule", [AdaptiveRule(), AdaptiveRule(gain=2.0, alpha_min=0.1, alpha_max=0.6), AdaptiveRule(grid_levels=4),
+                                  AdaptiveRule(assist_min=0.2), AdaptiveRule(assist_min=0.5, alpha_max=0.6)])
 def test_the_lookup_the_copilot_runs_is_the_reference_rule(rule):
     sigma_hat = torch.cat([torch.rand(5000) * 3, torch.rand(5000).pow(8) * 0.1])
     for cap in (1.0, 0.31):
@@ -76,6 +78,17 @@ def test_the_lookup_the_copilot_runs_is_the_reference_rule(rule):
 def test_gain_zero_always_picks_alpha_min():
     rule = AdaptiveRule(gain=0.0, alpha_min=0.2)
     assert level_alpha(torch.tensor([0.0, 5.0]), *alpha_levels(rule, *SCHEDULE), 1.0).tolist() == [0.2, 0.2]
+
+
+def test_assist_min_raises_the_assisted_rows_only():
+    """The floor lifts every level above 0 to assist_min and leaves an expert-like row (level 0) unassisted,
+    where alpha_min would assist it too; below the floor's level the rule is unchanged."""
+    sigma_hat = torch.cat([torch.tensor([0.0]), torch.rand(5000) * 3, torch.rand(5000).pow(8) * 0.1])
+    plain, floored = (rule_alpha(sigma_hat, AdaptiveRule(assist_min=m), 1.0, *SCHEDULE) for m in (0.0, 0.2))
+    assert floored[0] == 0.0 and (floored[plain == 0] == 0).all()
+    assert torch.equal(floored[plain > 0], plain[plain > 0].clamp(min=0.2))
+    assert (plain > 0).any() and (plain[plain > 0] < 0.2).any() and (plain >= 0.2).any()  # the sample crosses the floor
+    assert rule_alpha(sigma_hat[:1], AdaptiveRule(alpha_min=0.2), 1.0, *SCHEDULE).item() == 0.2
 
 
 def test_noise_level_is_the_rms_displacement():
@@ -208,6 +221,8 @@ def test_an_act_that_lengthens_no_row_runs_the_forward_model_once(csa, monkeypat
     ({"probe_intent": "no"}, "probe_intent must be 0 or 1"),
     ({"probe_lengthen": 2}, "probe_lengthen must be 0 or 1"),
     ({"probe_lengthen_room": 0.5}, "probe_lengthen_room must be a finite number >= 1"),
+    ({"assist_min": 1.5}, "assist_min must be a number in"),
+    ({"assist_min": 0.5, "alpha_max": 0.4}, "assist_min .* must not exceed alpha_max"),
 ])
 def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -281,7 +281,8 @@ def exported_adaptive(exported):
     root = Path(ckpts["student"]).parent
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
              "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx"), "plain_probe": str(root / "plain_probe.onnx"),
-             "own_intent": str(root / "own_intent.onnx"), "memory": str(root / "memory.onnx")}
+             "own_intent": str(root / "own_intent.onnx"), "memory": str(root / "memory.onnx"),
+             "floor": str(root / "floor.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
@@ -289,13 +290,15 @@ def exported_adaptive(exported):
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_intent=0", "--out", paths["plain_probe"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_lengthen=0", "--out", paths["own_intent"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "error_memory=0.5", "--out", paths["memory"]])
+    export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "assist_min=0.2", "--out", paths["floor"]])
     return ckpts, paths
 
 
 @pytest.mark.parametrize("name, path, rule", [("csa-adaptive", "csa-adaptive", None), ("csa-dagger-adaptive", "csa-dagger-adaptive", None),
                                               ("csa-dagger-adaptive", "no_restore", {"restore_max": 1.0}),
                                               ("csa-dagger-adaptive", "plain_probe", {"probe_intent": False}),
-                                              ("csa-dagger-adaptive", "own_intent", {"probe_lengthen": False})])
+                                              ("csa-dagger-adaptive", "own_intent", {"probe_lengthen": False}),
+                                              ("csa-adaptive", "floor", {"assist_min": 0.2})])
 def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adaptive, name, path, rule):
     from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
     from csa_lightning.copilots.adaptive_rule import AdaptiveRule
@@ -304,6 +307,8 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
     runtime = OnnxCopilot(paths[path])
     assert runtime.name == name and runtime.nfe(0.5) == 2 and runtime.nfe(0.0) == 0
     assert runtime.adaptive.restores == (rule != {"restore_max": 1.0})  # the method's rule restores; restore_max=1 does not
+    if path == "floor":  # the floor travels as the table's levels: none assisted below it
+        assert runtime.adaptive.levels[0] == 0.0 and runtime.adaptive.levels[1:].min() == 0.2
     assert runtime.gated == (path == "plain_probe")  # the plain probe: one graph with an intent_gate input
     assert runtime.lengthened == (path == "csa-dagger-adaptive")  # the method's lengthened probe: a graph with an intent_action input
     dagger = name == "csa-dagger-adaptive"

@@ -12,6 +12,7 @@ is equally noisy. Here that noise level is *estimated* per action, in two studen
        sigma_hat = ||norm(a_u) - norm(a_p)||_2 / sqrt(A)                         (`noise_level`)
    (the same reading of a_u as a noisy sample that the paper's alpha rests on, sec. 3.2).
 2. alpha_row = clip(round_to_grid(sigma_to_alpha(gain * sigma_hat)), alpha_min, alpha_max),
+   a level above 0 first raised to `assist_min` (off in the method: `ASSIST_MIN`),
    capped by the `alpha` passed to `act` (`rule_alpha`), then a_out = f(a_u, sigma(alpha_row), s):
    CSA itself at that row's alpha. An expert-like action (sigma_hat ~ 0.1) is left nearly untouched
    (alpha ~ 0.17, c_skip ~ 0.99), a random one (sigma_hat ~ 0.6-1.2 on the lander) gets alpha ~ 0.3-0.35.
@@ -118,12 +119,14 @@ def noise_level(user_action: Tensor, probe_action: Tensor) -> Tensor:
 
 def rule_alpha(sigma_hat: Tensor, rule: AdaptiveRule, cap: float, sigma_min: float, sigma_max: float, rho: float,
                gain: float | None = None) -> Tensor:
-    """alpha [B] (float64) = min(cap, clip(round_T(sigma_to_alpha(gain * sigma_hat)), alpha_min, alpha_max)), in [0, 1],
-    round_T rounding to the nearest level t / (T - 1) of a T = grid_levels grid (the paper's alpha = t / T);
+    """alpha [B] (float64) = min(cap, clip(floor(round_T(sigma_to_alpha(gain * sigma_hat))), alpha_min, alpha_max)), in
+    [0, 1], round_T rounding to the nearest level t / (T - 1) of a T = grid_levels grid (the paper's alpha = t / T) and
+    floor raising a level above 0 to `assist_min`;
     `gain`: the copilot's `effective_gain` (default: the rule's own)."""
     # The reference form of the rule; the copilot runs the same map as `alpha_levels` + `level_alpha`.
     alpha = sigma_to_alpha((rule.gain if gain is None else gain) * sigma_hat.double(), sigma_min, sigma_max, rho)
     alpha = torch.round(alpha * (rule.grid_levels - 1)) / (rule.grid_levels - 1)
+    alpha = torch.where(alpha > 0, alpha.clamp(min=rule.assist_min), alpha)  # an assisted row: at least assist_min
     return alpha.clamp(rule.alpha_min, rule.alpha_max).clamp(0.0, min(cap, 1.0))
 
 
@@ -139,6 +142,7 @@ def alpha_levels(rule: AdaptiveRule, sigma_min: float, sigma_max: float, rho: fl
     mids = ((grid[1:] + grid[:-1]) / 2).tolist()
     sigmas = [edm.alpha_to_sigma(m, sigma_min, sigma_max, rho) for m in mids]
     thresholds = torch.tensor([x / gain if gain > 0 else math.inf for x in sigmas], dtype=torch.float32)
+    grid = torch.where(grid > 0, grid.clamp(min=rule.assist_min), grid)  # `rule_alpha`'s floor on the assisted levels
     return thresholds, grid.clamp(rule.alpha_min, rule.alpha_max)
 
 

@@ -140,6 +140,18 @@ PROBE_LENGTHEN_ROOM = 2.0
 # batch's displacements into the next). `export --adaptive` carries it (the
 # torch-free runtime keeps the same memory, `runtime.adaptive.ErrorMemory`).
 ERROR_MEMORY = 0.0
+# The assistance floor: a row the rule assists at all (its grid level above 0) is assisted at alpha ASSIST_MIN at least;
+# a row at level 0 (an expert-like action, or one returned as restored) keeps its alpha. 0: off (the method's rule). Why
+# it was tried: on the longer-trained charger's noised pilot (2 x 30 selection episodes, csa-adaptive) the rule assists
+# the bulk of the steps (sigma_hat at most 0.110, four fifths of them) at 0.14-0.22, below the best fixed alpha (0.2):
+# at 0.2 in the bulk and the rule's own alpha in the tail the cell went from 75.0 to 90.0 %, at less than the rule in
+# the tail (0.1) to 73.3, so that cell's gap is the bulk's, not the tail's. A floor of 0.2 gives the same 90.0 there
+# with no threshold (at the paper's protocol, 10 x 30 reported episodes: 92.7 against the rule's 85.0, +7.7 [+3.0,
+# +12.3], and fixed CSA's 94.7), and on the lander's selection episodes no cell moved by more than 3.3 points. Why it
+# stays off: on the same student's other pilots it costs noisy -18.3 [-28.3, -8.3] and laggy -36.7 [-50.0, -23.3]
+# (csa-adaptive; 0.3: -55 and -57), the floor raising their low-level steps too (log, "The bulk, not the tail").
+# A study rule: `--adaptive_rule assist_min=0.2`; unlike `alpha_min` it leaves the level-0 rows unassisted.
+ASSIST_MIN = 0.0
 
 
 @dataclass(frozen=True)
@@ -169,6 +181,8 @@ class AdaptiveRule:
     probe_lengthen_room: float = PROBE_LENGTHEN_ROOM
     # the weight on the past of the lag-1 displacement product, the student's own squared error (`ERROR_MEMORY`); 0: off
     error_memory: float = ERROR_MEMORY
+    # the least alpha of a row the rule assists (grid level > 0; `ASSIST_MIN`); 0: off
+    assist_min: float = ASSIST_MIN
 
     def __post_init__(self) -> None:
         for name in ("probe_intent", "probe_lengthen"):
@@ -177,12 +191,14 @@ class AdaptiveRule:
                 if not (isinstance(value, (int, float)) and value in (0, 1)):
                     raise ValueError(f"AdaptiveRule.{name} must be 0 or 1 (false / true), got {value!r}")
                 object.__setattr__(self, name, bool(value))
-        for name in ("probe_alpha", "alpha_min", "alpha_max"):
+        for name in ("probe_alpha", "alpha_min", "alpha_max", "assist_min"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
                 raise ValueError(f"AdaptiveRule.{name} must be a number in [0, 1], got {value!r}")
         if self.alpha_min > self.alpha_max:
             raise ValueError(f"AdaptiveRule.alpha_min ({self.alpha_min}) must not exceed alpha_max ({self.alpha_max})")
+        if self.assist_min > self.alpha_max:
+            raise ValueError(f"AdaptiveRule.assist_min ({self.assist_min}) must not exceed alpha_max ({self.alpha_max})")
         if isinstance(self.gain, bool) or not isinstance(self.gain, (int, float)) or not (math.isfinite(self.gain) and self.gain >= 0.0):
             raise ValueError(f"AdaptiveRule.gain must be a finite number >= 0, got {self.gain!r}")
         if isinstance(self.error_reference, bool) or not isinstance(self.error_reference, (int, float)) or not (
@@ -311,5 +327,5 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
-__all__ = ["ERROR_MEMORY", "ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
+__all__ = ["ASSIST_MIN", "ERROR_MEMORY", "ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
            "RESTORE_MAX", "AdaptiveRule", "effective_gain", "probe_error_at", "recorded_probe_error"]
