@@ -1,0 +1,150 @@
+"""Study the adaptive rule's alpha per row: the method's probe and sigma_hat, another alpha (issue 14).
+
+Each variant replaces only the alpha that csa-adaptive (or, with --dagger, csa-dagger-adaptive) picks per row, and runs the
+evaluation protocol's own work units (`UnitRunner`: the same environment, pilot and episode seeds as `evaluate`), so two
+variants are paired on the same episodes. Used for docs/issue14.md, "The bulk, not the tail". For example:
+
+    python bench/rule_variants.py --config conf/charger_long.yaml --pilots noised --split report --blocks 0..9 \
+        --variants 'rule;max=0.2;fixed=0.2;sel=0.5' --out rule_variants.jsonl
+
+A variant is "B/T" (bulk part / tail part; "X" means X/X). Bulk: sigma_hat <= --tail; tail: above. Parts:
+  rule        the rule's alpha
+  <c>         a constant alpha c
+  g=<gain>    the rule's map at another effective gain
+  max=<a>     max(rule, a)                     (a floor: `AdaptiveRule.assist_min` = a)
+  med[=<g>]   max(rule, map(running median of the episode's sigma_hat, gain g or the copilot's))  (a pilot floor)
+  medonly     map(running median sigma_hat)
+  sel=<r>[:a] max(rule, a or 0.2) where the error memory's e2 <= r * sigma_hat^2, else the rule
+  fixed=<a>   (whole variant) the plan's fixed copilot (csa / csa-dagger) at alpha a, on the same units
+Rows the rule sets to 0 keep 0. Prints one JSON line per (variant, pilot), paired against the first variant
+(`paired_difference_ci`); --out appends the lines with their per-episode successes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from csa_lightning.copilots.adaptive import AdaptiveCSACopilot, AlphaChoice, alpha_levels, level_alpha
+from csa_lightning.copilots.adaptive_rule import AdaptiveRule
+from csa_lightning.evaluation.protocol import Unit, UnitRunner
+from csa_lightning.evaluation.stats import paired_difference_ci
+from csa_lightning.pipeline import Pipeline
+
+
+class RuleVariant(AdaptiveCSACopilot):
+    """csa-adaptive whose `choose_alpha` keeps the rule's probe and sigma_hat and returns the variant's alpha."""
+
+    variant = "rule"
+    tail = 0.110
+    alpha_sum, alpha_n = 0.0, 0
+
+    def reset(self, num_rows: int) -> None:
+        super().reset(num_rows)
+        self._hist = [[] for _ in range(num_rows)]
+        from csa_lightning.runtime.adaptive import ErrorMemory
+        self._mem = ErrorMemory(0.5)  # the error memory's e2, read as a selector only (sigma_hat untouched)
+        self._mem.reset(num_rows, self.action_dim)
+
+    def _map(self, sigma: torch.Tensor, gain: float | None) -> torch.Tensor:
+        csa = self.csa
+        th, lv = alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho, gain if gain is not None else self.effective_gain)
+        return level_alpha(sigma.float(), th, lv, 1.0)
+
+    def _part(self, part: str, base: torch.Tensor, sigma: torch.Tensor, med: torch.Tensor) -> torch.Tensor:
+        if part.startswith("sel="):  # floor 0.2 where the memory's e2 is at most r * sigma_hat^2 (mostly fresh noise)
+            r, _, a = part[4:].partition(":")
+            fresh = self._e2 <= float(r) * sigma.double() ** 2
+            return torch.where(fresh, base.clamp(min=float(a or 0.2)), base)
+        if part == "rule":
+            return base
+        if part.startswith("g="):
+            return self._map(sigma, float(part[2:]))
+        if part.startswith("max="):
+            return base.clamp(min=float(part[4:]))
+        if part == "medonly":
+            return self._map(med, None)
+        if part.startswith("med"):
+            gain = float(part[4:]) if part.startswith("med=") else None
+            return torch.maximum(base, self._map(med, gain))
+        return torch.full_like(base, float(part))
+
+    def choose_alpha(self, state, user_action, cap, intent=None) -> AlphaChoice:
+        choice = super().choose_alpha(state, user_action, cap, intent)
+        sigma, base = choice.sigma_hat, choice.alpha
+        ua = user_action if choice.restored is None else choice.restored
+        disp = ((ua - choice.probe) * self._scale).cpu().numpy()
+        self._e2 = torch.from_numpy(self._mem.update(disp, user_action.cpu().numpy(), self._episode_rows)).double()
+        rows = self._episode_rows if self._episode_rows is not None else np.arange(len(sigma))
+        med = torch.empty_like(sigma)
+        for i, r in enumerate(np.asarray(rows).tolist()):
+            self._hist[r].append(float(sigma[i]))
+            med[i] = float(np.median(self._hist[r]))
+        bulk_part, _, tail_part = self.variant.partition("/")
+        tail_part = tail_part or bulk_part
+        bulk = self._part(bulk_part, base, sigma, med)
+        tail = self._part(tail_part, base, sigma, med)
+        alpha = torch.where(sigma <= self.tail, bulk, tail).to(base.dtype)
+        alpha = alpha.masked_fill(base == 0, 0.0).clamp(max=cap)
+        self.alpha_sum += float(alpha.sum()); self.alpha_n += alpha.numel()
+        return AlphaChoice(alpha, sigma, choice.probe, choice.restored)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", required=True, help="pipeline config whose student (and plan) to use")
+    p.add_argument("--variants", default="rule", help="';'-separated variants (module docstring); the first is the control")
+    p.add_argument("--pilots", default="", help="comma-separated pilots (default: the plan's)")
+    p.add_argument("--split", default="selection", choices=("selection", "report"))
+    p.add_argument("--blocks", default="0,1", help="seed blocks of the split: 0,1 or a range 0..9")
+    p.add_argument("--tail", type=float, default=0.110, help="sigma_hat above which a row is in the tail (B/T variants)")
+    p.add_argument("--dagger", action="store_true", help="csa-dagger-adaptive instead of csa-adaptive")
+    p.add_argument("--out", default="", help="append JSON lines, with per-episode successes, to this file")
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    blocks = list(range(int(a.blocks.split("..")[0]), int(a.blocks.split("..")[1]) + 1)) if ".." in a.blocks else [int(b) for b in a.blocks.split(",")]
+    base = Pipeline(a.config)
+    plan = base.evaluation_plan({"workers": 1})
+    copilot = RuleVariant.from_checkpoint(plan.checkpoints["student"], dagger=a.dagger, rule=AdaptiveRule())
+    copilot.tail = a.tail
+    name = "csa-dagger-adaptive" if a.dagger else "csa-adaptive"
+    runner = UnitRunner(plan, {name: copilot})
+    fixed_name = "csa-dagger" if a.dagger else "csa"
+    fixed_runner = None
+    pilots = a.pilots.split(",") if a.pilots else list(plan.pilots)
+    results: dict[tuple[str, str], list[list[float]]] = {}
+    for variant in a.variants.split(";"):
+        copilot.variant = variant
+        for pilot in pilots:
+            t0, succ, dev = time.time(), [], []
+            copilot.alpha_sum, copilot.alpha_n = 0.0, 0
+            for b in blocks:
+                if variant.startswith("fixed="):
+                    if fixed_runner is None:
+                        from csa_lightning.evaluation.copilots import build_copilots
+                        fixed_runner = UnitRunner(plan, build_copilots((fixed_name,), plan.checkpoints, plan.task.spec))
+                    r = fixed_runner.run(Unit(pilot, fixed_name, float(variant[6:]), a.split, b))
+                else:
+                    r = runner.run(Unit(pilot, name, 1.0, a.split, b))
+                succ.append(r.success.astype(float).tolist())
+                dev.append(float(r.action_deviation.mean()))
+            results[(variant, pilot)] = succ
+            row = {"variant": variant, "pilot": pilot, "dagger": a.dagger, "split": a.split, "blocks": blocks,
+                   "effective_gain": copilot.effective_gain, "success": float(np.mean(succ)) * 100,
+                   "deviation": float(np.mean(dev)), "alpha_mean": copilot.alpha_sum / max(copilot.alpha_n, 1), "seconds": round(time.time() - t0, 1), "per_episode": succ}
+            first = a.variants.split(";")[0]
+            if variant != first and (first, pilot) in results:
+                row["vs_" + first] = paired_difference_ci(succ, results[(first, pilot)])
+            line = json.dumps(row)
+            print(json.dumps({k: v for k, v in row.items() if k != "per_episode"}), flush=True)
+            if a.out:
+                with open(a.out, "a") as f:
+                    f.write(line + "\n")
+    runner.close()
+
+
+if __name__ == "__main__":
+    main()
