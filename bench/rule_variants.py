@@ -33,6 +33,9 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 from csa_lightning.evaluation.protocol import Unit, UnitRunner
 from csa_lightning.evaluation.stats import paired_difference_ci
 from csa_lightning.pipeline import Pipeline
+from csa_lightning.runtime.adaptive import ErrorMemory
+
+SELECTOR_MEMORY = 0.5  # the error memory's weight for `sel=` (the study value of `--adaptive_rule error_memory=0.5`)
 
 
 class RuleVariant(AdaptiveCSACopilot):
@@ -45,14 +48,16 @@ class RuleVariant(AdaptiveCSACopilot):
     def reset(self, num_rows: int) -> None:
         super().reset(num_rows)
         self._hist = [[] for _ in range(num_rows)]
-        from csa_lightning.runtime.adaptive import ErrorMemory
-        self._mem = ErrorMemory(0.5)  # the error memory's e2, read as a selector only (sigma_hat untouched)
+        self._mem = ErrorMemory(SELECTOR_MEMORY)  # the error memory's e2, read as a selector only (sigma_hat untouched)
         self._mem.reset(num_rows, self.action_dim)
 
     def _map(self, sigma: torch.Tensor, gain: float | None) -> torch.Tensor:
-        csa = self.csa
-        th, lv = alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho, gain if gain is not None else self.effective_gain)
-        return level_alpha(sigma.float(), th, lv, 1.0)
+        gain = self.effective_gain if gain is None else gain
+        lookups = self.__dict__.setdefault("_lookups", {})
+        if gain not in lookups:  # once per gain, as the copilot's own lookup
+            csa = self.csa
+            lookups[gain] = alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho, gain)
+        return level_alpha(sigma.float(), *lookups[gain], 1.0)
 
     def _part(self, part: str, base: torch.Tensor, sigma: torch.Tensor, med: torch.Tensor) -> torch.Tensor:
         if part.startswith("sel="):  # floor 0.2 where the memory's e2 is at most r * sigma_hat^2 (mostly fresh noise)
@@ -75,14 +80,17 @@ class RuleVariant(AdaptiveCSACopilot):
     def choose_alpha(self, state, user_action, cap, intent=None) -> AlphaChoice:
         choice = super().choose_alpha(state, user_action, cap, intent)
         sigma, base = choice.sigma_hat, choice.alpha
-        ua = user_action if choice.restored is None else choice.restored
-        disp = ((ua - choice.probe) * self._scale).cpu().numpy()
-        self._e2 = torch.from_numpy(self._mem.update(disp, user_action.cpu().numpy(), self._episode_rows)).double()
-        rows = self._episode_rows if self._episode_rows is not None else np.arange(len(sigma))
-        med = torch.empty_like(sigma)
-        for i, r in enumerate(np.asarray(rows).tolist()):
-            self._hist[r].append(float(sigma[i]))
-            med[i] = float(np.median(self._hist[r]))
+        if "sel=" in self.variant:  # the memory follows every step of an episode (a variant holds for a whole unit)
+            ua = user_action if choice.restored is None else choice.restored
+            disp = ((ua - choice.probe) * self._scale).cpu().numpy()
+            self._e2 = torch.from_numpy(self._mem.update(disp, user_action.cpu().numpy(), self._episode_rows)).double()
+        med = sigma
+        if "med" in self.variant:  # each episode's running median sigma_hat
+            rows = self._episode_rows if self._episode_rows is not None else np.arange(len(sigma))
+            med = torch.empty_like(sigma)
+            for i, r in enumerate(np.asarray(rows).tolist()):
+                self._hist[r].append(float(sigma[i]))
+                med[i] = float(np.median(self._hist[r]))
         bulk_part, _, tail_part = self.variant.partition("/")
         tail_part = tail_part or bulk_part
         bulk = self._part(bulk_part, base, sigma, med)
@@ -91,6 +99,12 @@ class RuleVariant(AdaptiveCSACopilot):
         alpha = alpha.masked_fill(base == 0, 0.0).clamp(max=cap)
         self.alpha_sum += float(alpha.sum()); self.alpha_n += alpha.numel()
         return AlphaChoice(alpha, sigma, choice.probe, choice.restored)
+
+
+def parse_blocks(text: str) -> list[int]:
+    """"0,1" -> [0, 1]; "0..9" -> [0, ..., 9] (inclusive)."""
+    first, sep, last = text.partition("..")
+    return list(range(int(first), int(last) + 1)) if sep else [int(b) for b in text.split(",")]
 
 
 def main() -> None:
@@ -105,28 +119,24 @@ def main() -> None:
     p.add_argument("--out", default="", help="append JSON lines, with per-episode successes, to this file")
     a = p.parse_args()
     torch.set_num_threads(1)
-    blocks = list(range(int(a.blocks.split("..")[0]), int(a.blocks.split("..")[1]) + 1)) if ".." in a.blocks else [int(b) for b in a.blocks.split(",")]
-    base = Pipeline(a.config)
-    plan = base.evaluation_plan({"workers": 1})
+    blocks = parse_blocks(a.blocks)
+    plan = Pipeline(a.config).evaluation_plan({"workers": 1})
     copilot = RuleVariant.from_checkpoint(plan.checkpoints["student"], dagger=a.dagger, rule=AdaptiveRule())
     copilot.tail = a.tail
-    name = "csa-dagger-adaptive" if a.dagger else "csa-adaptive"
-    runner = UnitRunner(plan, {name: copilot})
-    fixed_name = "csa-dagger" if a.dagger else "csa"
-    fixed_runner = None
+    name, fixed_name = ("csa-dagger-adaptive", "csa-dagger") if a.dagger else ("csa-adaptive", "csa")
+    # the fixed copilot is the one the adaptive copilot wraps (`fixed=`): one runner, one environment for both
+    runner = UnitRunner(plan, {name: copilot, fixed_name: copilot.csa})
     pilots = a.pilots.split(",") if a.pilots else list(plan.pilots)
+    variants = a.variants.split(";")
     results: dict[tuple[str, str], list[list[float]]] = {}
-    for variant in a.variants.split(";"):
+    for variant in variants:
         copilot.variant = variant
         for pilot in pilots:
             t0, succ, dev = time.time(), [], []
             copilot.alpha_sum, copilot.alpha_n = 0.0, 0
             for b in blocks:
                 if variant.startswith("fixed="):
-                    if fixed_runner is None:
-                        from csa_lightning.evaluation.copilots import build_copilots
-                        fixed_runner = UnitRunner(plan, build_copilots((fixed_name,), plan.checkpoints, plan.task.spec))
-                    r = fixed_runner.run(Unit(pilot, fixed_name, float(variant[6:]), a.split, b))
+                    r = runner.run(Unit(pilot, fixed_name, float(variant[6:]), a.split, b))
                 else:
                     r = runner.run(Unit(pilot, name, 1.0, a.split, b))
                 succ.append(r.success.astype(float).tolist())
@@ -135,14 +145,12 @@ def main() -> None:
             row = {"variant": variant, "pilot": pilot, "dagger": a.dagger, "split": a.split, "blocks": blocks,
                    "effective_gain": copilot.effective_gain, "success": float(np.mean(succ)) * 100,
                    "deviation": float(np.mean(dev)), "alpha_mean": copilot.alpha_sum / max(copilot.alpha_n, 1), "seconds": round(time.time() - t0, 1), "per_episode": succ}
-            first = a.variants.split(";")[0]
-            if variant != first and (first, pilot) in results:
-                row["vs_" + first] = paired_difference_ci(succ, results[(first, pilot)])
-            line = json.dumps(row)
+            if variant != variants[0] and (variants[0], pilot) in results:
+                row["vs_" + variants[0]] = paired_difference_ci(succ, results[(variants[0], pilot)])
             print(json.dumps({k: v for k, v in row.items() if k != "per_episode"}), flush=True)
             if a.out:
                 with open(a.out, "a") as f:
-                    f.write(line + "\n")
+                    f.write(json.dumps(row) + "\n")
     runner.close()
 
 

@@ -126,8 +126,13 @@ def rule_alpha(sigma_hat: Tensor, rule: AdaptiveRule, cap: float, sigma_min: flo
     # The reference form of the rule; the copilot runs the same map as `alpha_levels` + `level_alpha`.
     alpha = sigma_to_alpha((rule.gain if gain is None else gain) * sigma_hat.double(), sigma_min, sigma_max, rho)
     alpha = torch.round(alpha * (rule.grid_levels - 1)) / (rule.grid_levels - 1)
-    alpha = torch.where(alpha > 0, alpha.clamp(min=rule.assist_min), alpha)  # an assisted row: at least assist_min
-    return alpha.clamp(rule.alpha_min, rule.alpha_max).clamp(0.0, min(cap, 1.0))
+    return clip_level(alpha, rule).clamp(0.0, min(cap, 1.0))
+
+
+def clip_level(level: Tensor, rule: AdaptiveRule) -> Tensor:
+    """A grid level as the rule assists at it: a level above 0 raised to `assist_min`, then clipped to [alpha_min,
+    alpha_max]; shared by the reference form (`rule_alpha`) and the lookup (`alpha_levels`)."""
+    return torch.where(level > 0, level.clamp(min=rule.assist_min), level).clamp(rule.alpha_min, rule.alpha_max)
 
 
 def alpha_levels(rule: AdaptiveRule, sigma_min: float, sigma_max: float, rho: float, gain: float | None = None) -> tuple[Tensor, Tensor]:
@@ -142,8 +147,7 @@ def alpha_levels(rule: AdaptiveRule, sigma_min: float, sigma_max: float, rho: fl
     mids = ((grid[1:] + grid[:-1]) / 2).tolist()
     sigmas = [edm.alpha_to_sigma(m, sigma_min, sigma_max, rho) for m in mids]
     thresholds = torch.tensor([x / gain if gain > 0 else math.inf for x in sigmas], dtype=torch.float32)
-    grid = torch.where(grid > 0, grid.clamp(min=rule.assist_min), grid)  # `rule_alpha`'s floor on the assisted levels
-    return thresholds, grid.clamp(rule.alpha_min, rule.alpha_max)
+    return thresholds, clip_level(grid, rule)
 
 
 def level_alpha(sigma_hat: Tensor, thresholds: Tensor, levels: Tensor, cap: float) -> Tensor:
@@ -307,5 +311,5 @@ class AdaptiveCSACopilot(Copilot):
         return 2 if self.nfe(alpha) == 2 and self.rule.restore_max > 1.0 and self.rule.probe_intent else 1
 
 
-__all__ = ["AdaptiveCSACopilot", "AlphaChoice", "alpha_levels", "explained_by_restoration", "level_alpha", "noise_level",
+__all__ = ["AdaptiveCSACopilot", "AlphaChoice", "alpha_levels", "clip_level", "explained_by_restoration", "level_alpha", "noise_level",
            "restore_magnitude", "rule_alpha", "sigma_to_alpha"]
