@@ -319,7 +319,9 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
         for cap in ADAPTIVE_CAPS:
             out, expected = runtime.act(state, action, cap), reference.act(state, action, cap)
             chosen, torch_alpha = runtime.last_alpha, reference.last_choice.alpha.numpy()
-            assert ((chosen >= 0) & (chosen <= cap)).all() and len(np.unique(chosen)) > 1
+            assert ((chosen >= 0) & (chosen <= cap)).all()
+            if cap > (rule or {}).get("assist_min", 0.0):  # at a cap the floor reaches, every assisted row is at the cap
+                assert len(np.unique(chosen)) > 1
             same = chosen == torch_alpha
             assert same.mean() >= 0.999, f"{name} cap {cap}: {int((~same).sum())} rows at another level"
             assert float(np.abs(out[same] - expected[same]).max()) <= ATOL
