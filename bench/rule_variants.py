@@ -15,6 +15,7 @@ A variant is "B/T" (bulk part / tail part; "X" means X/X). Bulk: sigma_hat <= --
   med[=<g>]   max(rule, map(running median of the episode's sigma_hat, gain g or the copilot's))  (a pilot floor)
   medonly     map(running median sigma_hat)
   sel=<r>[:a] max(rule, a or 0.2) where the error memory's e2 <= r * sigma_hat^2, else the rule
+              (sel=0.5 is the package's `--adaptive_rule fresh_floor=0.2`, episode for episode)
   fixed=<a>   (whole variant) the plan's fixed copilot (csa / csa-dagger) at alpha a, on the same units
 Rows the rule sets to 0 keep 0. Prints one JSON line per (variant, pilot), paired against the first variant
 (`paired_difference_ci`); --out appends the lines with their per-episode successes.
@@ -33,7 +34,7 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 from csa_lightning.evaluation.protocol import Unit, UnitRunner
 from csa_lightning.evaluation.stats import paired_difference_ci
 from csa_lightning.pipeline import Pipeline
-from csa_lightning.runtime.adaptive import ErrorMemory
+from csa_lightning.runtime.adaptive import ErrorMemory, fresh_noise
 
 SELECTOR_MEMORY = 0.5  # the error memory's weight for `sel=` (the study value of `--adaptive_rule error_memory=0.5`)
 
@@ -62,7 +63,7 @@ class RuleVariant(AdaptiveCSACopilot):
     def _part(self, part: str, base: torch.Tensor, sigma: torch.Tensor, med: torch.Tensor) -> torch.Tensor:
         if part.startswith("sel="):  # floor 0.2 where the memory's e2 is at most r * sigma_hat^2 (mostly fresh noise)
             r, _, a = part[4:].partition(":")
-            fresh = self._e2 <= float(r) * sigma.double() ** 2
+            fresh = torch.from_numpy(fresh_noise(sigma.cpu().numpy(), self._e2.numpy(), float(r)))
             return torch.where(fresh, base.clamp(min=float(a or 0.2)), base)
         if part == "rule":
             return base

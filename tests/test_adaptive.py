@@ -223,6 +223,11 @@ def test_an_act_that_lengthens_no_row_runs_the_forward_model_once(csa, monkeypat
     ({"probe_lengthen_room": 0.5}, "probe_lengthen_room must be a finite number >= 1"),
     ({"assist_min": 1.5}, "assist_min must be a number in"),
     ({"assist_min": 0.5, "alpha_max": 0.4}, "assist_min .* must not exceed alpha_max"),
+    ({"fresh_floor": -0.1}, "fresh_floor must be a number in"),
+    ({"fresh_floor": 0.5, "alpha_max": 0.4}, "fresh_floor .* must not exceed alpha_max"),
+    ({"fresh_ratio": -1.0}, "fresh_ratio must be a finite number >= 0"),
+    ({"fresh_ratio": float("inf")}, "fresh_ratio must be a finite number >= 0"),
+    ({"fresh_memory": 1.0}, r"fresh_memory must be a number in \[0, 1\)"),
 ])
 def test_rule_constants_are_checked_once_with_what_to_fix(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -761,3 +766,74 @@ def test_the_runtime_refuses_a_table_whose_error_memory_is_out_of_range(csa):
     meta["rule"]["error_memory"] = 1.5
     with pytest.raises(ValueError, match="error_memory 1.5"):
         AdaptiveTable.from_metadata(meta, 2)
+
+
+FRESH = AdaptiveRule(fresh_floor=0.2, restore_max=1.0)  # the fresh-noise floor (`FRESH_FLOOR`, off in the method)
+
+
+@pytest.mark.parametrize("dagger", [False, True])
+def test_the_fresh_floor_lifts_the_assisted_rows_of_fresh_noise_only(csa, dagger):
+    """An episode's first step has no persistent part (e2 0): every assisted row is fresh noise and gets the floor at
+    least, the unassisted ones keep 0, the others the rule's alpha; a displacement that repeats step after step (not a
+    held action) is persistent, and the rule's own alpha comes back. Always in [0, cap]."""
+    # gain 1, unscaled: the tiny student's probe moves these actions (~1e-2 and ~1e-1 long) to levels on both sides of 0.2
+    unscaled = {"restore_max": 1.0, "gain": 1.0, "error_reference": 0.0}
+    floored, plain = (AdaptiveCSACopilot(csa[dagger], AdaptiveRule(fresh_floor=f, **unscaled)) for f in (0.2, 0.0))
+    s, a = batch(64, seed=31, scale=0.02)
+    a[32:] *= 10
+    assert floored.memory is not None and floored.rule.remembers
+    firsts = {}
+    for cap in (1.0, 0.1):
+        floored.reset(64)
+        first = firsts[cap] = floored.choose_alpha(torch.from_numpy(s), torch.from_numpy(a), cap).alpha
+        rule = plain.choose_alpha(torch.from_numpy(s), torch.from_numpy(a), cap).alpha
+        assisted = rule > 0
+        assert assisted.any() and (~assisted).any() and (rule[assisted] < min(0.2, cap)).any()  # the sample crosses the floor
+        assert torch.equal(first[assisted], rule[assisted].clamp(min=min(0.2, cap))) and (first[~assisted] == 0).all()
+        assert ((first >= 0) & (first <= cap)).all()
+    floored.reset(64)
+    for k in range(8):
+        last = floored.choose_alpha(torch.from_numpy(s), torch.from_numpy(a + np.float32(1e-5 * k)), 1.0).alpha
+    assert torch.equal(last, plain.choose_alpha(torch.from_numpy(s), torch.from_numpy(a + np.float32(1e-5 * 7)), 1.0).alpha)
+    assert not torch.equal(last, firsts[1.0])
+
+
+def test_the_fresh_floor_is_deterministic_for_a_history_and_off_in_a_constant_rule(csa):
+    copilot = AdaptiveCSACopilot(csa[False], FRESH)
+    history = [batch(16, seed=k) for k in (40, 41, 42)]
+    runs = []
+    for _ in range(2):
+        copilot.reset(16)
+        runs.append([copilot.act(s, a, 1.0) for s, a in history])
+    for x, y in zip(*runs):
+        np.testing.assert_array_equal(x, y)
+    constant = AdaptiveCSACopilot(csa[False], AdaptiveRule(fresh_floor=0.2, alpha_min=0.3, alpha_max=0.3))
+    assert constant.memory is None and not constant.rule.remembers
+    s, a = history[0]
+    np.testing.assert_array_equal(constant.act(s, a, 1.0), csa[False].act(s, a, 0.3))
+
+
+def test_the_runtime_applies_the_fresh_floor_as_the_torch_copilot_does(csa):
+    """The torch-free runtime (`adaptive_act`, over the torch graph here) keeps the same selector memory and floor: the
+    same alphas step after step, and a table with a fresh constant out of range is refused."""
+    from csa_lightning.runtime.adaptive import RuleMemory
+
+    copilot = AdaptiveCSACopilot(csa[False], AdaptiveRule(fresh_floor=0.2, restore_max=1.0, gain=1.0, error_reference=0.0))
+    meta = json.loads(json.dumps(copilot.table()))
+    table = AdaptiveTable.from_metadata(meta, 2)
+    assert table.remembers
+    memory = RuleMemory(table.rule)
+    copilot.reset(64)
+    memory.reset(64, 2)
+    s, a = batch(64, seed=33, scale=0.02)
+    a[32:] *= 10
+    for k in range(4):
+        step = a + np.float32(1e-4 * k) * (k % 2)  # fresh and persistent steps both
+        copilot.act(s, step, 1.0)
+        _, alpha = adaptive_act(lambda st, ua, level: csa[False].act(st, ua, level), table, s, step, 1.0, memory=memory)
+        assert (alpha == copilot.last_choice.alpha.numpy()).mean() > 0.97
+    for name, value in (("fresh_floor", 1.5), ("fresh_ratio", -1.0), ("fresh_memory", 1.0)):
+        bad = json.loads(json.dumps(meta))
+        bad["rule"][name] = value
+        with pytest.raises(ValueError, match=f"{name} {value}"):
+            AdaptiveTable.from_metadata(bad, 2)

@@ -282,7 +282,7 @@ def exported_adaptive(exported):
     paths = {"csa-adaptive": str(root / "adaptive.onnx"), "csa-dagger-adaptive": str(root / "dagger-adaptive.onnx"),
              "gain1": str(root / "gain1.onnx"), "no_restore": str(root / "no_restore.onnx"), "plain_probe": str(root / "plain_probe.onnx"),
              "own_intent": str(root / "own_intent.onnx"), "memory": str(root / "memory.onnx"),
-             "floor": str(root / "floor.onnx")}
+             "floor": str(root / "floor.onnx"), "fresh": str(root / "fresh.onnx")}
     run_subcommand("export", ["--checkpoint", ckpts["student"], "--adaptive", "--out", paths["csa-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--out", paths["csa-dagger-adaptive"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "gain=1", "--out", paths["gain1"]])
@@ -291,6 +291,7 @@ def exported_adaptive(exported):
     export_main(["--checkpoint", ckpts["student"], "--dagger", "--adaptive", "--adaptive_rule", "probe_lengthen=0", "--out", paths["own_intent"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "error_memory=0.5", "--out", paths["memory"]])
     export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "assist_min=0.2", "--out", paths["floor"]])
+    export_main(["--checkpoint", ckpts["student"], "--adaptive", "--adaptive_rule", "fresh_floor=0.2", "--out", paths["fresh"]])
     return ckpts, paths
 
 
@@ -334,16 +335,18 @@ def test_adaptive_onnx_picks_the_torch_copilots_alphas_and_actions(exported_adap
     np.testing.assert_array_equal(runtime.act(state, action, 0.0), action)
 
 
-def test_the_exported_error_memory_follows_each_episode_as_the_torch_copilot_does(exported_adaptive):
-    """`error_memory`: after `reset`, step after step and on a shrinking set of live episodes (`rows=`), the runtime picks
-    the torch copilot's alphas and actions; and the memory is what moves them (a copilot without it picks others)."""
+@pytest.mark.parametrize("path, rule", [("memory", {"error_memory": 0.5}), ("fresh", {"fresh_floor": 0.2})])
+def test_the_exported_memories_follow_each_episode_as_the_torch_copilot_does(exported_adaptive, path, rule):
+    """`error_memory`, and the fresh-noise floor's selector (`fresh_floor`): after `reset`, step after step and on a
+    shrinking set of live episodes (`rows=`), the runtime picks the torch copilot's alphas and actions; and the memory is
+    what moves them (a copilot without it picks others: lower alphas with the error memory, higher with the floor)."""
     from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
     from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 
     ckpts, paths = exported_adaptive
-    runtime, forgetful = OnnxCopilot(paths["memory"]), OnnxCopilot(paths["csa-adaptive"])
+    runtime, forgetful = OnnxCopilot(paths[path]), OnnxCopilot(paths["csa-adaptive"])
     assert runtime.adaptive.remembers and not forgetful.adaptive.remembers
-    reference = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], rule=AdaptiveRule(error_memory=0.5))
+    reference = AdaptiveCSACopilot.from_checkpoint(ckpts["student"], rule=AdaptiveRule.from_settings(rule))
     stats, n = torch_copilot(ckpts, "csa").normalizer.stats(), PARITY_SAMPLES
     runtime.reset(n)
     reference.reset(n)
@@ -357,7 +360,8 @@ def test_the_exported_error_memory_follows_each_episode_as_the_torch_copilot_doe
         assert same.mean() >= 0.99, f"step {k}: {int((~same).sum())} rows at another level"
         assert float(np.abs(out[same] - expected[same]).max()) <= ATOL
     forgetful.act(state[rows], action[rows], 1.0)
-    assert (forgetful.last_alpha != runtime.last_alpha).any() and (runtime.last_alpha <= forgetful.last_alpha + 1e-12).mean() > 0.5
+    towards = (runtime.last_alpha <= forgetful.last_alpha + 1e-12) if path == "memory" else (runtime.last_alpha >= forgetful.last_alpha - 1e-12)
+    assert (forgetful.last_alpha != runtime.last_alpha).any() and towards.mean() > 0.5
 
 
 def test_adaptive_export_carries_its_rule(exported_adaptive):

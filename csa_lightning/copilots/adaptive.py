@@ -46,7 +46,10 @@ With the error memory (`AdaptiveRule.error_memory`, off in the method: `ERROR_ME
 student's own squared error at the state, estimated from time alone (`ErrorMemory`: the lag-1 product of an episode's
 consecutive displacements, since a pilot's noise is drawn afresh each step and the student's error moves with the state;
 its one home is the torch-free runtime's, which the export applies too).
-The copilot then keeps each episode's last displacement: `reset(num_episodes)` at the start of each batch of episodes,
+With the fresh-noise floor (`AdaptiveRule.fresh_floor`, off in the method: `FRESH_FLOOR`), an assisted row whose
+displacement is mostly noise drawn afresh at that step (a second memory's persistent part e2 at most `fresh_ratio` times
+sigma_hat^2, `runtime.adaptive.fresh_noise`) is assisted at that floor at least; sigma_hat itself is not changed.
+With either, the copilot keeps each episode's last displacement: `reset(num_episodes)` at the start of each batch of episodes,
 and `act(..., rows=)` when acting on some of them; its output is deterministic for a given history since the reset.
 
 CSA-dagger's probe reads the intent of a_u lengthened restore_max times (`AdaptiveRule.probe_lengthen`), on the rows with
@@ -77,7 +80,7 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule, effective_gain, r
 from csa_lightning.copilots.base import Copilot
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.diffusion import edm
-from csa_lightning.runtime.adaptive import ErrorMemory, without_own_error
+from csa_lightning.runtime.adaptive import RuleMemory, adjusted_sigma
 
 
 def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
@@ -186,7 +189,7 @@ class AdaptiveCSACopilot(Copilot):
         self._probe_csa = csa if not csa.dagger or self.rule.probe_intent else csa.with_dagger(False)
         self._lengthens_probe = csa.dagger and self.rule.lengthens_probe  # CSA-dagger's probe under a lengthened a_u's intent
         self.last_choice: AlphaChoice | None = None
-        self.memory = ErrorMemory(self.rule.error_memory) if self.rule.remembers else None
+        self.memory = RuleMemory(self.rule.to_dict()) if self.rule.remembers else None
         self._thresholds, self._levels = (t.to(self.device) for t in alpha_levels(self.rule, csa.sigma_min, csa.sigma_max, csa.rho,
                                                                                     self.effective_gain))
         n = csa.normalizer  # sigma_hat in raw units: the normaliser's per-dim scale 2 / span, and 1 / sqrt(A)
@@ -215,11 +218,15 @@ class AdaptiveCSACopilot(Copilot):
         if rule.restore_max > 1.0:  # a timid action lengthened first, its remaining displacement read as noise
             restored = self._within_range(user_action * restore_magnitude(user_action, probe, rule)[:, None])
         displacement = ((user_action if restored is None else restored) - probe) * self._scale
-        sigma_hat = displacement.norm(dim=-1)  # `noise_level`, normalised
-        if self.memory is not None:  # the pilot's noise alone: the student's own error at the state taken out (`ErrorMemory`)
+        sigma_hat, fresh = displacement.norm(dim=-1), None  # `noise_level`, normalised
+        if self.memory is not None:  # the error memory's sigma_hat (the student's own error out), the fresh-noise rows
             e2 = self.memory.update(displacement.cpu().numpy(), user_action.cpu().numpy(), self._episode_rows)
-            sigma_hat = torch.from_numpy(without_own_error(sigma_hat.cpu().numpy(), e2)).to(sigma_hat)
+            adjusted, fresh = adjusted_sigma(sigma_hat.cpu().numpy(), e2, rule.fresh_ratio)
+            sigma_hat = torch.from_numpy(adjusted).to(sigma_hat)
         alpha = level_alpha(sigma_hat, self._thresholds, self._levels, cap)
+        if fresh is not None:  # the fresh-noise floor (`AdaptiveRule.fresh_floor`), on the assisted rows
+            floored = torch.from_numpy(fresh).to(alpha.device) & (alpha > 0)
+            alpha = torch.where(floored, alpha.clamp(min=min(rule.fresh_floor, cap)), alpha)
         if restored is not None and rule.restore_explained > 0.0:  # a timid action, explained: returned as restored
             alpha = alpha.masked_fill(explained_by_restoration(user_action, restored, probe, rule), 0.0)
         return AlphaChoice(alpha, sigma_hat, probe, restored)

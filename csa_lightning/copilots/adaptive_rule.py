@@ -152,6 +152,24 @@ ERROR_MEMORY = 0.0
 # (csa-adaptive; 0.3: -55 and -57), the floor raising their low-level steps too (log, "The bulk, not the tail").
 # A study rule: `--adaptive_rule assist_min=0.2`; unlike `alpha_min` it leaves the level-0 rows unassisted.
 ASSIST_MIN = 0.0
+# The fresh-noise floor: a row the rule assists (grid level above 0) whose displacement from the probe looks like fresh
+# noise is assisted at FRESH_FLOOR at least; the other rows keep the rule's alpha. 0: off (the method's rule). "Fresh": a
+# second `ErrorMemory` (weight FRESH_MEMORY), read beside the rule and not taken out of sigma_hat, estimates the part of
+# the squared displacement that persists from step to step (the student's own error at the state, a held action's
+# drift); a row whose estimate e2 is at most FRESH_RATIO times sigma_hat^2 (before any error memory) is mostly noise
+# drawn afresh at that step (`runtime.adaptive.fresh_noise`). Why: the assistance floor (`ASSIST_MIN`) lifts the longer
+# charger's noised pilot but raises the noisy pilot's expert steps and the laggy pilot's held ones as well; neither
+# sigma_hat's level nor its median over an episode tells those apart, the lag-1 products do (log, "The bulk, not the
+# tail"). FRESH_RATIO 0.5 (half the squared displacement) was set before any run, the floor 0.2 is the longer charger's
+# selected fixed alpha, FRESH_MEMORY the error memory's study weight (0.5, not tuned). At the paper's protocol (10 x 30
+# reported episodes, paired on the same episodes as the method's rule, `bench/rule_variants.py --variants
+# 'rule;sel=0.5'`, its first form): csa-adaptive's longer-charger noised cell +5.3 [+0.7, +10.0] (half its gap to fixed
+# CSA), its other three cells and the lander's four within noise (lander slow +1.3 [+0.3, +2.7]); the dagger variant's
+# longer-charger noised cell -6.7 [-12.7, -0.7]. Off until the peg's and the other charger students are measured: a
+# study rule, `--adaptive_rule fresh_floor=0.2`. Like the error memory it needs `reset` at each batch of episodes.
+FRESH_FLOOR = 0.0
+FRESH_RATIO = 0.5
+FRESH_MEMORY = 0.5
 
 
 @dataclass(frozen=True)
@@ -183,6 +201,12 @@ class AdaptiveRule:
     error_memory: float = ERROR_MEMORY
     # the least alpha of a row the rule assists (grid level > 0; `ASSIST_MIN`); 0: off
     assist_min: float = ASSIST_MIN
+    # the least alpha of an assisted row whose displacement looks like fresh noise (`FRESH_FLOOR`); 0: off
+    fresh_floor: float = FRESH_FLOOR
+    # a row is fresh noise where the selector memory's e2 <= fresh_ratio * sigma_hat^2 (`FRESH_RATIO`)
+    fresh_ratio: float = FRESH_RATIO
+    # the weight on the past of the selector's memory (`FRESH_MEMORY`, an `ErrorMemory` of its own)
+    fresh_memory: float = FRESH_MEMORY
 
     def __post_init__(self) -> None:
         for name in ("probe_intent", "probe_lengthen"):
@@ -191,7 +215,7 @@ class AdaptiveRule:
                 if not (isinstance(value, (int, float)) and value in (0, 1)):
                     raise ValueError(f"AdaptiveRule.{name} must be 0 or 1 (false / true), got {value!r}")
                 object.__setattr__(self, name, bool(value))
-        for name in ("probe_alpha", "alpha_min", "alpha_max", "assist_min"):
+        for name in ("probe_alpha", "alpha_min", "alpha_max", "assist_min", "fresh_floor"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0):
                 raise ValueError(f"AdaptiveRule.{name} must be a number in [0, 1], got {value!r}")
@@ -199,6 +223,13 @@ class AdaptiveRule:
             raise ValueError(f"AdaptiveRule.alpha_min ({self.alpha_min}) must not exceed alpha_max ({self.alpha_max})")
         if self.assist_min > self.alpha_max:
             raise ValueError(f"AdaptiveRule.assist_min ({self.assist_min}) must not exceed alpha_max ({self.alpha_max})")
+        if self.fresh_floor > self.alpha_max:
+            raise ValueError(f"AdaptiveRule.fresh_floor ({self.fresh_floor}) must not exceed alpha_max ({self.alpha_max})")
+        if isinstance(self.fresh_ratio, bool) or not isinstance(self.fresh_ratio, (int, float)) or not (
+                math.isfinite(self.fresh_ratio) and self.fresh_ratio >= 0.0):
+            raise ValueError(f"AdaptiveRule.fresh_ratio must be a finite number >= 0, got {self.fresh_ratio!r}")
+        if isinstance(self.fresh_memory, bool) or not isinstance(self.fresh_memory, (int, float)) or not 0.0 <= self.fresh_memory < 1.0:
+            raise ValueError(f"AdaptiveRule.fresh_memory must be a number in [0, 1), got {self.fresh_memory!r}")
         if isinstance(self.gain, bool) or not isinstance(self.gain, (int, float)) or not (math.isfinite(self.gain) and self.gain >= 0.0):
             raise ValueError(f"AdaptiveRule.gain must be a finite number >= 0, got {self.gain!r}")
         if isinstance(self.error_reference, bool) or not isinstance(self.error_reference, (int, float)) or not (
@@ -273,9 +304,10 @@ class AdaptiveRule:
 
     @property
     def remembers(self) -> bool:
-        """Whether the rule keeps each episode's last displacement (`ERROR_MEMORY`): the copilot then needs `reset` at the
-        start of each batch of episodes. A constant rule makes no probe and remembers nothing."""
-        return self.error_memory > 0.0 and not self.is_constant
+        """Whether the rule keeps each episode's last displacement (`ERROR_MEMORY`, or the fresh-noise floor's selector,
+        `FRESH_FLOOR`): the copilot then needs `reset` at the start of each batch of episodes. A constant rule makes no
+        probe and remembers nothing."""
+        return (self.error_memory > 0.0 or self.fresh_floor > 0.0) and not self.is_constant
 
     @property
     def lengthens_probe(self) -> bool:
@@ -327,5 +359,5 @@ def probe_error_at(record: Mapping[str, Any] | None, probe_alpha: float) -> floa
     return record.get(CSA_ADAPTIVE) if record.get("probe_alpha") == probe_alpha else None
 
 
-__all__ = ["ASSIST_MIN", "ERROR_MEMORY", "ERROR_REFERENCE", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
+__all__ = ["ASSIST_MIN", "ERROR_MEMORY", "ERROR_REFERENCE", "FRESH_FLOOR", "FRESH_MEMORY", "FRESH_RATIO", "GAIN", "GRID_LEVELS", "PLAIN_GAIN_MAX", "PROBE_ALPHA", "PROBE_INTENT", "PROBE_LENGTHEN", "PROBE_LENGTHEN_ROOM", "RESTORE_COS", "RESTORE_EXPLAINED",
            "RESTORE_MAX", "AdaptiveRule", "effective_gain", "probe_error_at", "recorded_probe_error"]

@@ -60,7 +60,7 @@ from csa_lightning.copilots.adaptive import AdaptiveCSACopilot
 from csa_lightning.copilots.adaptive_rule import AdaptiveRule, recorded_probe_error
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.modules.base import load_checkpoint
-from csa_lightning.runtime.adaptive import AdaptiveTable, ErrorMemory, adaptive_act
+from csa_lightning.runtime.adaptive import AdaptiveTable, RuleMemory, adaptive_act
 from csa_lightning.runtime.onnx_copilot import ADAPTIVE_FORMAT, FORMAT, INTENT_ACTION, INTENT_GATE, METADATA_PREFIX
 from csa_lightning.versions import library_versions
 
@@ -267,10 +267,10 @@ def check_adaptive(model_bytes: bytes, adaptive: AdaptiveCSACopilot, atol: float
                   INTENT_ACTION: lambda s, a, alpha: call(s, a, alpha, intent_action=table.probe_intent_action(a))}.get(probe)
 
     state, action = sample_inputs(csa.normalizer.stats(), samples, seed=13)
-    # a rule with the error memory: each cap's check is the second step of `samples` episodes, the first (another
-    # action at the same states) filling both memories
+    # a rule that remembers (the error memory, the fresh-noise floor): each cap's check is the second step of `samples`
+    # episodes, the first (another action at the same states) filling both copilots' memories
     first = sample_inputs(csa.normalizer.stats(), samples, seed=15)[1] if table.remembers else None
-    memory = ErrorMemory(table.rule["error_memory"]) if table.remembers else None
+    memory = RuleMemory(table.rule) if table.remembers else None
     errors, disagree = {}, {}
     for cap in ADAPTIVE_CHECK_CAPS:
         if memory is not None:

@@ -5,7 +5,9 @@ sigma(probe_alpha), the rule's magnitude restoration where it is on (`restore_ma
 the probe lengthened onto it, within the data's action range), sigma_hat = ||(a_u - a_probe) * scale||_2 per row
 (the normalised RMS displacement, `noise_level`, of the restored action), the row's alpha = the level of sigma_hat's bucket (capped by the `alpha` of `act`;
 0 for a row that restoration explains, `restore_explained`), then one call per distinct level (level 0: a copy of a_u; the probe level: the probe's output).
-With the rule's error memory (`ErrorMemory`, whose one home this is), sigma_hat first loses the student's own error.
+With the rule's error memory (`ErrorMemory`, whose one home this is), sigma_hat first loses the student's own error;
+with its fresh-noise floor, a row whose displacement is mostly fresh noise (`fresh_noise`) is assisted at that floor
+at least (`fresh_floor`); `RuleMemory` keeps both memories.
 
 The lookup (thresholds, levels) and the per-dimension scale are not recomputed here: the export writes
 the torch copilot's own (`AdaptiveCSACopilot.table`) into the metadata (`csa.adaptive`), so the rule
@@ -77,6 +79,47 @@ def without_own_error(sigma_hat: np.ndarray, e2: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(sigma_hat * sigma_hat - np.maximum(e2, 0.0), 0.0)).astype(np.float32)
 
 
+def fresh_noise(sigma_hat: np.ndarray, e2: np.ndarray, ratio: float) -> np.ndarray:
+    """[B] bool: rows whose displacement is mostly noise drawn afresh at this step (`AdaptiveRule.fresh_floor`): the
+    part that persists from step to step (the selector memory's e2) at most `ratio` times sigma_hat^2, in float64."""
+    return np.asarray(e2, np.float64) <= float(ratio) * np.square(np.asarray(sigma_hat, np.float64))
+
+
+def fresh_floor(alpha: np.ndarray, fresh: np.ndarray, floor: float, cap: float) -> np.ndarray:
+    """alpha [B] with the fresh-noise floor: a fresh row the rule assists (alpha > 0) at min(floor, cap) at least."""
+    return np.where(fresh & (alpha > 0), np.maximum(alpha, min(float(floor), cap)), alpha)
+
+
+class RuleMemory:
+    """What a rule remembers per episode (`AdaptiveRule.remembers`): the error memory, whose e2 leaves sigma_hat
+    (`error_memory`), and the fresh-noise floor's selector, a memory of its own read beside sigma_hat (`fresh_floor`,
+    weight `fresh_memory`). Each is None where the rule has it off; both see the same displacements. The torch copilot,
+    the exported one and the export's check keep theirs here, so the two agree."""
+
+    def __init__(self, rule: Mapping[str, Any]) -> None:
+        error, floor = float(rule.get("error_memory", 0.0)), float(rule.get("fresh_floor", 0.0))
+        self.error = ErrorMemory(error) if error > 0.0 else None
+        self.fresh = ErrorMemory(float(rule.get("fresh_memory", 0.0))) if floor > 0.0 else None
+
+    def reset(self, num_rows: int, action_dim: int) -> None:
+        """New episodes in rows 0 .. num_rows - 1 (`ErrorMemory.reset`)."""
+        for memory in (self.error, self.fresh):
+            if memory is not None:
+                memory.reset(num_rows, action_dim)
+
+    def update(self, displacement: np.ndarray, user_action: np.ndarray, rows: Any = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(the error memory's e2, the selector's e2) of the episodes `rows` (`ErrorMemory.update`; None where off)."""
+        return tuple(None if m is None else m.update(displacement, user_action, rows) for m in (self.error, self.fresh))  # type: ignore[return-value]
+
+
+def adjusted_sigma(sigma_hat: np.ndarray, e2: tuple[np.ndarray | None, np.ndarray | None], ratio: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """(sigma_hat less the error memory's e2 where it is on, the fresh rows where the selector is on): what a
+    remembering rule reads from one step's sigma_hat, before its lookup."""
+    error, fresh = e2
+    rows = None if fresh is None else fresh_noise(sigma_hat, fresh, ratio)
+    return (sigma_hat if error is None else without_own_error(sigma_hat, error)), rows
+
+
 @dataclass(frozen=True)
 class AdaptiveTable:
     """What the runtime needs of an `AdaptiveRule`: the probe level, the bucket thresholds of sigma_hat,
@@ -127,7 +170,7 @@ class AdaptiveTable:
     @property
     def remembers(self) -> bool:
         """Whether the rule keeps each episode's last displacement (`AdaptiveRule.remembers`; exports before it have none)."""
-        return float(self.rule.get("error_memory", 0.0)) > 0.0 and not self.constant
+        return (float(self.rule.get("error_memory", 0.0)) > 0.0 or float(self.rule.get("fresh_floor", 0.0)) > 0.0) and not self.constant
 
     @property
     def constant(self) -> bool:
@@ -154,9 +197,11 @@ class AdaptiveTable:
                 or (table.restores and any(b is None or b.shape != (action_dim,) or not np.isfinite(b).all()
                                            for b in (table.action_min, table.action_max)))):
             raise ValueError(f"{source} has an inconsistent csa.adaptive table: re-export it with `export --adaptive`")
-        memory = table.rule.get("error_memory", 0.0)
-        if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not 0.0 <= memory < 1.0:
-            raise ValueError(f"{source} has an inconsistent csa.adaptive table (error_memory {memory!r}): re-export it with `export --adaptive`")
+        for name, ok in (("error_memory", lambda v: 0.0 <= v < 1.0), ("fresh_memory", lambda v: 0.0 <= v < 1.0),
+                         ("fresh_floor", lambda v: 0.0 <= v <= 1.0), ("fresh_ratio", lambda v: math.isfinite(v) and v >= 0.0)):
+            value = table.rule.get(name, 0.0)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not ok(value):
+                raise ValueError(f"{source} has an inconsistent csa.adaptive table ({name} {value!r}): re-export it with `export --adaptive`")
         return table
 
     def restore(self, user_action: np.ndarray, probe: np.ndarray) -> np.ndarray:
@@ -170,16 +215,19 @@ class AdaptiveTable:
         return self._within_range(user_action * k[:, None])
 
     def choose(self, user_action: np.ndarray, probe: np.ndarray, cap: float, original: np.ndarray | None = None,
-               memory: ErrorMemory | None = None, rows: Any = None) -> np.ndarray:
+               memory: RuleMemory | None = None, rows: Any = None) -> np.ndarray:
         """alpha [B] (float64) of each row (`AdaptiveCSACopilot.choose_alpha` after its probe call); `user_action`:
         the restored action where the rule restores, `original` then the action before it (for `restore_explained`);
-        `memory` (with the episodes' `rows`): the rule's error memory, where it remembers."""
+        `memory` (with the episodes' `rows`): the rule's memories, where it remembers."""
         displacement = (user_action - probe) * self.scale
-        sigma_hat = np.sqrt(np.square(displacement).sum(axis=-1, dtype=np.float32))
+        sigma_hat, fresh = np.sqrt(np.square(displacement).sum(axis=-1, dtype=np.float32)), None
         if memory is not None:
-            sigma_hat = without_own_error(sigma_hat, memory.update(displacement, user_action if original is None else original, rows))
+            e2 = memory.update(displacement, user_action if original is None else original, rows)
+            sigma_hat, fresh = adjusted_sigma(sigma_hat, e2, float(self.rule.get("fresh_ratio", 0.0)))
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
         alpha = np.minimum(alpha, cap) if cap < 1.0 else alpha
+        if fresh is not None:
+            alpha = fresh_floor(alpha, fresh, float(self.rule["fresh_floor"]), cap)
         explained = float(self.rule.get("restore_explained", 0.0))
         changed = None if original is None or explained == 0.0 else (user_action != original).any(-1)
         if changed is not None and changed.any():  # `explained_by_restoration`: returned as restored
@@ -190,11 +238,11 @@ class AdaptiveTable:
 
 
 def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_action: np.ndarray, cap: float,
-                 probe_call: GraphCall | None = None, memory: ErrorMemory | None = None, rows: Any = None) -> tuple[np.ndarray, np.ndarray]:
+                 probe_call: GraphCall | None = None, memory: RuleMemory | None = None, rows: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """(action [B, A], alpha [B]) for validated float32 inputs: the probe call (none for a constant rule), then one
     call per distinct level; the result never shares memory with `user_action` (level 0 returns a copy).
     `probe_call`: the graph call the probe runs when it is not `call` (CSA-dagger's plain probe, `AdaptiveTable.plain_probe`,
-    or its lengthened one, `AdaptiveTable.lengthened_probe`). `memory`, `rows`: the error memory of a rule that
+    or its lengthened one, `AdaptiveTable.lengthened_probe`). `memory`, `rows`: the memories of a rule that
     remembers (`AdaptiveTable.remembers`) and the episodes this call's rows belong to."""
     if table.constant:
         probe, alpha = None, np.full(user_action.shape[0], min(float(table.levels[0]), cap))
@@ -227,4 +275,5 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
     return out, alpha
 
 
-__all__ = ["AdaptiveTable", "ErrorMemory", "GraphCall", "adaptive_act", "without_own_error"]
+__all__ = ["AdaptiveTable", "ErrorMemory", "GraphCall", "RuleMemory", "adaptive_act", "adjusted_sigma", "fresh_floor", "fresh_noise",
+           "without_own_error"]

@@ -21,7 +21,7 @@ import numpy as np
 
 from csa_lightning import validation
 from csa_lightning.diffusion.schedule import alpha_to_sigma  # the torch-free home of edm.alpha_to_sigma's formula
-from csa_lightning.runtime.adaptive import AdaptiveTable, ErrorMemory, adaptive_act
+from csa_lightning.runtime.adaptive import AdaptiveTable, RuleMemory, adaptive_act
 
 METADATA_PREFIX = "csa."
 FORMAT = 1  # csa.format written by csa_lightning.deploy.export for a fixed-alpha copilot (CSA, CSA-dagger)
@@ -98,8 +98,8 @@ class OnnxCopilot:
         self.adaptive: AdaptiveTable | None = None if m.get("adaptive") is None else AdaptiveTable.from_metadata(
             m["adaptive"], self.action_dim, repr(self.path))
         self.last_alpha: np.ndarray | None = None
-        # the rule's error memory (`AdaptiveTable.remembers`): each episode's last displacement, forgotten by `reset`
-        self.memory: ErrorMemory | None = ErrorMemory(self.adaptive.rule["error_memory"]) if self.adaptive is not None and self.adaptive.remembers else None
+        # the rule's memories (`AdaptiveTable.remembers`): each episode's last displacement, forgotten by `reset`
+        self.memory: RuleMemory | None = RuleMemory(self.adaptive.rule) if self.adaptive is not None and self.adaptive.remembers else None
         self._episode_rows: Any = None
         # csa-dagger-adaptive with the plain probe (`AdaptiveRule.probe_intent` off): its graph takes intent_gate [1] (1: CSA-dagger,
         # 0: the plain student, `FoldedCSA.step_gated`)
@@ -136,13 +136,13 @@ class OnnxCopilot:
         return alpha_to_sigma(alpha, self.sigma_min, self.sigma_max, self.rho)
 
     def reset(self, num_rows: int) -> None:
-        """New episodes in rows 0 .. num_rows - 1 (the `Copilot.reset` contract): a rule with the error memory forgets."""
+        """New episodes in rows 0 .. num_rows - 1 (the `Copilot.reset` contract): a rule that remembers forgets."""
         if self.memory is not None:
             self.memory.reset(num_rows, self.action_dim)
 
     def act(self, state: Any, user_action: np.ndarray, alpha: float, rows: Any = None) -> np.ndarray:
         """Assist a pilot: alpha = 0 returns `user_action` unchanged, alpha = 1 ignores it (`rows`: the episodes of the
-        `reset` batch this call's rows belong to, read by a rule with the error memory; the `Copilot.act` contract)."""
+        `reset` batch this call's rows belong to, read by a rule that remembers; the `Copilot.act` contract)."""
         self._episode_rows = rows
         return validation.guarded_act(self._run, state, user_action, alpha, self.state_dim, self.action_dim, self.name)
 
