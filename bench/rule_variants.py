@@ -17,6 +17,8 @@ A variant is "B/T" (bulk part / tail part; "X" means X/X). Bulk: sigma_hat <= --
   sel=<r>[:a] max(rule, a or 0.2) where the error memory's e2 <= r * sigma_hat^2, else the rule
               (sel=0.5 is the package's `--adaptive_rule fresh_floor=0.2`, episode for episode)
   fixed=<a>   (whole variant) the plan's fixed copilot (csa / csa-dagger) at alpha a, on the same units
+  with:<overrides>  (whole variant) the package's adaptive copilot under `--adaptive_rule <overrides>`
+              (e.g. with:error_memory=0.5,fresh_floor=0.2), on the same units
 Rows the rule sets to 0 keep 0. Prints one JSON line per (variant, pilot), paired against the first variant
 (`paired_difference_ci`); --out appends the lines with their per-episode successes.
 """
@@ -127,6 +129,7 @@ def main() -> None:
     name, fixed_name = ("csa-dagger-adaptive", "csa-dagger") if a.dagger else ("csa-adaptive", "csa")
     # the fixed copilot is the one the adaptive copilot wraps (`fixed=`): one runner, one environment for both
     runner = UnitRunner(plan, {name: copilot, fixed_name: copilot.csa})
+    others: dict[str, tuple[AdaptiveCSACopilot, UnitRunner]] = {}  # `with:` variants: the package's copilot, its own runner
     pilots = a.pilots.split(",") if a.pilots else list(plan.pilots)
     variants = a.variants.split(";")
     results: dict[tuple[str, str], list[list[float]]] = {}
@@ -136,7 +139,13 @@ def main() -> None:
             t0, succ, dev = time.time(), [], []
             copilot.alpha_sum, copilot.alpha_n = 0.0, 0
             for b in blocks:
-                if variant.startswith("fixed="):
+                if variant.startswith("with:"):
+                    if variant not in others:
+                        rule = AdaptiveRule.from_settings(AdaptiveRule.parse_overrides(variant[5:]))
+                        other = AdaptiveCSACopilot.from_checkpoint(plan.checkpoints["student"], dagger=a.dagger, rule=rule)
+                        others[variant] = (other, UnitRunner(plan, {name: other}))
+                    r = others[variant][1].run(Unit(pilot, name, 1.0, a.split, b))
+                elif variant.startswith("fixed="):
                     r = runner.run(Unit(pilot, fixed_name, float(variant[6:]), a.split, b))
                 else:
                     r = runner.run(Unit(pilot, name, 1.0, a.split, b))
@@ -145,7 +154,7 @@ def main() -> None:
             results[(variant, pilot)] = succ
             row = {"variant": variant, "pilot": pilot, "dagger": a.dagger, "split": a.split, "blocks": blocks,
                    "effective_gain": copilot.effective_gain, "success": float(np.mean(succ)) * 100,
-                   "deviation": float(np.mean(dev)), "alpha_mean": copilot.alpha_sum / max(copilot.alpha_n, 1), "seconds": round(time.time() - t0, 1), "per_episode": succ}
+                   "deviation": float(np.mean(dev)), "alpha_mean": copilot.alpha_sum / copilot.alpha_n if copilot.alpha_n else None, "seconds": round(time.time() - t0, 1), "per_episode": succ}
             if variant != variants[0] and (variants[0], pilot) in results:
                 row["vs_" + variants[0]] = paired_difference_ci(succ, results[(variants[0], pilot)])
             print(json.dumps({k: v for k, v in row.items() if k != "per_episode"}), flush=True)
@@ -153,6 +162,8 @@ def main() -> None:
                 with open(a.out, "a") as f:
                     f.write(json.dumps(row) + "\n")
     runner.close()
+    for _, other_runner in others.values():
+        other_runner.close()
 
 
 if __name__ == "__main__":
