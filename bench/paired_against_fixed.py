@@ -1,0 +1,66 @@
+"""Pair `bench/rule_variants.py` rows with fixed CSA at its selected alpha, from an evaluation's kept units (issue 14).
+
+The fixed copilot runs by the protocol itself (`python -m csa_lightning evaluate --config conf/<task>.yaml --copilots csa
+--out_dir runs/<task>/eval_fixed`); its units (`<out_dir>/units/*.json`, `evaluation.unit_store`) hold each episode's
+outcome, on the same episodes as the variants' rows (the protocol's own units). Per pilot: the alpha with the best
+selection success (ties: the smallest), then each variant's paired difference on the reported episodes. For example:
+
+    python bench/paired_against_fixed.py runs/peg/eval_fixed peg_rows.jsonl 'rule;with:error_memory=0.5,fresh_floor=0.2'
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from csa_lightning.evaluation.stats import paired_difference_ci
+
+
+def fixed_units(out_dir: Path, copilot: str = "csa") -> dict[tuple[str, float, str, int], np.ndarray]:
+    """(pilot, alpha, split, seed) -> success per episode, of `copilot`'s kept units."""
+    units = {}
+    for path in sorted((out_dir / "units").glob("*.json")):
+        stored = json.loads(path.read_text())
+        key = stored["key"]
+        if key["copilot"] == copilot:
+            units[(key["pilot"], key["alpha"], key["split"], key["seed"])] = np.asarray(stored["result"]["success"], float)
+    return units
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("out_dir", type=Path, help="the fixed copilot's evaluation --out_dir")
+    p.add_argument("rows", help="comma-separated JSON-lines files written by bench/rule_variants.py --out")
+    p.add_argument("variants", help="';'-separated variants to pair")
+    p.add_argument("--copilot", default="csa", help="the fixed copilot (csa, csa-dagger)")
+    a = p.parse_args()
+    units = fixed_units(a.out_dir, a.copilot)
+    rows = {}
+    for name in a.rows.split(","):
+        for line in open(name):
+            r = json.loads(line)
+            if r["split"] == "report" and r["dagger"] == (a.copilot == "csa-dagger"):
+                rows[(r["variant"], r["pilot"])] = r
+    for pilot in sorted({k[0] for k in units}):
+        selection: dict[float, list[float]] = {}
+        for (p_, alpha, split, _), success in units.items():
+            if p_ == pilot and split == "selection":
+                selection.setdefault(alpha, []).append(float(success.mean()))
+        if not selection:
+            continue
+        best = max(sorted(selection), key=lambda alpha: np.mean(selection[alpha]))
+        seeds = sorted(k[3] for k in units if k[0] == pilot and k[1] == best and k[2] == "report")
+        fixed = [units[(pilot, best, "report", s)].tolist() for s in seeds]
+        out = {"pilot": pilot, "alpha": best, "fixed": float(np.mean(fixed)) * 100, "seeds": len(seeds),
+               "selection": {str(k): float(np.mean(v)) * 100 for k, v in sorted(selection.items())}}
+        for variant in a.variants.split(";"):
+            row = rows.get((variant, pilot))
+            if row is not None and len(row["per_episode"]) == len(fixed):
+                out[variant] = {"success": row["success"], "vs_fixed": paired_difference_ci(row["per_episode"], fixed)}
+        print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
