@@ -165,8 +165,12 @@ ASSIST_MIN = 0.0
 # reported episodes, paired on the same episodes as the method's rule, `bench/rule_variants.py --variants
 # 'rule;sel=0.5'`, its first form): csa-adaptive's longer-charger noised cell +5.3 [+0.7, +10.0] (half its gap to fixed
 # CSA), its other three cells and the lander's four within noise (lander slow +1.3 [+0.3, +2.7]); the dagger variant's
-# longer-charger noised cell -6.7 [-12.7, -0.7]. Off until the peg's and the other charger students are measured: a
-# study rule, `--adaptive_rule fresh_floor=0.2`. Like the error memory it needs `reset` at each batch of episodes.
+# longer-charger noised cell -6.7 [-12.7, -0.7]. Then on the peg's and the charger table's students too (log, "The
+# fresh-noise floor in the package"): no csa-adaptive cell of 16 significantly worse than the method's rule, the charger
+# table's noised cell +9.0 [+3.0, +15.0] and +7.7 [+2.0, +13.0] above fixed CSA; the dagger's charger laggy -9.3
+# [-15.3, -3.7]; with `error_memory=0.5` as well, no cell of 16 worse and four above. Off in the method, a study rule
+# (`--adaptive_rule fresh_floor=0.2`): like the error memory, it makes alpha depend on the episode's history, not the
+# input alone (the issue's "must hold"), and it costs the dagger variant. It needs `reset` at each batch of episodes.
 FRESH_FLOOR = 0.0
 FRESH_RATIO = 0.5
 FRESH_MEMORY = 0.5
