@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from csa_lightning.evaluation.stats import paired_difference_ci
+from csa_lightning.evaluation.unit_store import result_from_dict
 
 
 def fixed_units(out_dir: Path, copilot: str = "csa") -> dict[tuple[str, float, str, int], np.ndarray]:
@@ -25,7 +26,7 @@ def fixed_units(out_dir: Path, copilot: str = "csa") -> dict[tuple[str, float, s
         stored = json.loads(path.read_text())
         key = stored["key"]
         if key["copilot"] == copilot:
-            units[(key["pilot"], key["alpha"], key["split"], key["seed"])] = np.asarray(stored["result"]["success"], float)
+            units[(key["pilot"], key["alpha"], key["split"], key["seed"])] = result_from_dict(stored["result"]).success.astype(float)
     return units
 
 

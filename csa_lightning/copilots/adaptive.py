@@ -80,7 +80,7 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule, effective_gain, r
 from csa_lightning.copilots.base import Copilot
 from csa_lightning.copilots.csa import CSACopilot
 from csa_lightning.diffusion import edm
-from csa_lightning.runtime.adaptive import RuleMemory, adjusted_sigma
+from csa_lightning.runtime.adaptive import RuleMemory
 
 
 def restore_magnitude(user_action: Tensor, probe: Tensor, rule: AdaptiveRule) -> Tensor:
@@ -220,13 +220,12 @@ class AdaptiveCSACopilot(Copilot):
         displacement = ((user_action if restored is None else restored) - probe) * self._scale
         sigma_hat, fresh = displacement.norm(dim=-1), None  # `noise_level`, normalised
         if self.memory is not None:  # the error memory's sigma_hat (the student's own error out), the fresh-noise rows
-            e2 = self.memory.update(displacement.cpu().numpy(), user_action.cpu().numpy(), self._episode_rows)
-            adjusted, fresh = adjusted_sigma(sigma_hat.cpu().numpy(), e2, rule.fresh_ratio)
+            adjusted, fresh = self.memory.read(sigma_hat.cpu().numpy(), displacement.cpu().numpy(), user_action.cpu().numpy(),
+                                               self._episode_rows)
             sigma_hat = torch.from_numpy(adjusted).to(sigma_hat)
         alpha = level_alpha(sigma_hat, self._thresholds, self._levels, cap)
-        if fresh is not None:  # the fresh-noise floor (`AdaptiveRule.fresh_floor`), on the assisted rows
-            floored = torch.from_numpy(fresh).to(alpha.device) & (alpha > 0)
-            alpha = torch.where(floored, alpha.clamp(min=min(rule.fresh_floor, cap)), alpha)
+        if fresh is not None:  # the fresh-noise floor (`AdaptiveRule.fresh_floor`), on the assisted rows: the runtime's own
+            alpha = torch.from_numpy(self.memory.lift(alpha.cpu().numpy(), fresh, cap)).to(alpha.device)
         if restored is not None and rule.restore_explained > 0.0:  # a timid action, explained: returned as restored
             alpha = alpha.masked_fill(explained_by_restoration(user_action, restored, probe, rule), 0.0)
         return AlphaChoice(alpha, sigma_hat, probe, restored)

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping
 
 from csa_lightning.copilots import CSA_ADAPTIVE
+from csa_lightning.runtime.adaptive import RuleMemory  # torch-free, as this module
 
 # The probe level: sigma(0.4) ~ 0.97 ~ 2 sigma_data (c_skip ~ 0.21), large enough to pull a flawed action
 # onto the expert's, small enough to stay near a_u's own mode. Chosen once, on lander states the expert
@@ -311,7 +312,7 @@ class AdaptiveRule:
         """Whether the rule keeps each episode's last displacement (`ERROR_MEMORY`, or the fresh-noise floor's selector,
         `FRESH_FLOOR`): the copilot then needs `reset` at the start of each batch of episodes. A constant rule makes no
         probe and remembers nothing."""
-        return (self.error_memory > 0.0 or self.fresh_floor > 0.0) and not self.is_constant
+        return RuleMemory.keeps(self.to_dict()) and not self.is_constant
 
     @property
     def lengthens_probe(self) -> bool:

@@ -93,13 +93,19 @@ def fresh_floor(alpha: np.ndarray, fresh: np.ndarray, floor: float, cap: float) 
 class RuleMemory:
     """What a rule remembers per episode (`AdaptiveRule.remembers`): the error memory, whose e2 leaves sigma_hat
     (`error_memory`), and the fresh-noise floor's selector, a memory of its own read beside sigma_hat (`fresh_floor`,
-    weight `fresh_memory`). Each is None where the rule has it off; both see the same displacements. The torch copilot,
-    the exported one and the export's check keep theirs here, so the two agree."""
+    weight `fresh_memory`, ratio `fresh_ratio`). Each is None where the rule has it off; both see the same displacements.
+    The torch copilot, the exported one and the export's check keep theirs here, so the two agree."""
 
     def __init__(self, rule: Mapping[str, Any]) -> None:
-        error, floor = float(rule.get("error_memory", 0.0)), float(rule.get("fresh_floor", 0.0))
+        error, self.floor = float(rule.get("error_memory", 0.0)), float(rule.get("fresh_floor", 0.0))
+        self.ratio = float(rule.get("fresh_ratio", 0.0))
         self.error = ErrorMemory(error) if error > 0.0 else None
-        self.fresh = ErrorMemory(float(rule.get("fresh_memory", 0.0))) if floor > 0.0 else None
+        self.fresh = ErrorMemory(float(rule.get("fresh_memory", 0.0))) if self.floor > 0.0 else None
+
+    @staticmethod
+    def keeps(rule: Mapping[str, Any]) -> bool:
+        """Whether a rule's constants ask for a memory at all (a constant rule, which makes no probe, keeps none even so)."""
+        return float(rule.get("error_memory", 0.0)) > 0.0 or float(rule.get("fresh_floor", 0.0)) > 0.0
 
     def reset(self, num_rows: int, action_dim: int) -> None:
         """New episodes in rows 0 .. num_rows - 1 (`ErrorMemory.reset`)."""
@@ -107,17 +113,17 @@ class RuleMemory:
             if memory is not None:
                 memory.reset(num_rows, action_dim)
 
-    def update(self, displacement: np.ndarray, user_action: np.ndarray, rows: Any = None) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(the error memory's e2, the selector's e2) of the episodes `rows` (`ErrorMemory.update`; None where off)."""
-        return tuple(None if m is None else m.update(displacement, user_action, rows) for m in (self.error, self.fresh))  # type: ignore[return-value]
+    def read(self, sigma_hat: np.ndarray, displacement: np.ndarray, user_action: np.ndarray,
+             rows: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(sigma_hat less the error memory's e2 where it is on, the fresh rows where the selector is on) of one step of
+        the episodes `rows`, given its displacements and raw user actions (`ErrorMemory.update`); remembers them."""
+        error, fresh = (None if m is None else m.update(displacement, user_action, rows) for m in (self.error, self.fresh))
+        return (sigma_hat if error is None else without_own_error(sigma_hat, error)), (
+            None if fresh is None else fresh_noise(sigma_hat, fresh, self.ratio))
 
-
-def adjusted_sigma(sigma_hat: np.ndarray, e2: tuple[np.ndarray | None, np.ndarray | None], ratio: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """(sigma_hat less the error memory's e2 where it is on, the fresh rows where the selector is on): what a
-    remembering rule reads from one step's sigma_hat, before its lookup."""
-    error, fresh = e2
-    rows = None if fresh is None else fresh_noise(sigma_hat, fresh, ratio)
-    return (sigma_hat if error is None else without_own_error(sigma_hat, error)), rows
+    def lift(self, alpha: np.ndarray, fresh: np.ndarray | None, cap: float) -> np.ndarray:
+        """alpha [B] with the fresh-noise floor on the fresh rows (`fresh_floor`); alpha itself without the selector."""
+        return alpha if fresh is None else fresh_floor(alpha, fresh, self.floor, cap)
 
 
 @dataclass(frozen=True)
@@ -170,7 +176,7 @@ class AdaptiveTable:
     @property
     def remembers(self) -> bool:
         """Whether the rule keeps each episode's last displacement (`AdaptiveRule.remembers`; exports before it have none)."""
-        return (float(self.rule.get("error_memory", 0.0)) > 0.0 or float(self.rule.get("fresh_floor", 0.0)) > 0.0) and not self.constant
+        return RuleMemory.keeps(self.rule) and not self.constant
 
     @property
     def constant(self) -> bool:
@@ -222,12 +228,11 @@ class AdaptiveTable:
         displacement = (user_action - probe) * self.scale
         sigma_hat, fresh = np.sqrt(np.square(displacement).sum(axis=-1, dtype=np.float32)), None
         if memory is not None:
-            e2 = memory.update(displacement, user_action if original is None else original, rows)
-            sigma_hat, fresh = adjusted_sigma(sigma_hat, e2, float(self.rule.get("fresh_ratio", 0.0)))
+            sigma_hat, fresh = memory.read(sigma_hat, displacement, user_action if original is None else original, rows)
         alpha = self.levels[np.searchsorted(self.thresholds, sigma_hat, side="left")]  # == torch.bucketize(right=False)
         alpha = np.minimum(alpha, cap) if cap < 1.0 else alpha
-        if fresh is not None:
-            alpha = fresh_floor(alpha, fresh, float(self.rule["fresh_floor"]), cap)
+        if memory is not None:
+            alpha = memory.lift(alpha, fresh, cap)
         explained = float(self.rule.get("restore_explained", 0.0))
         changed = None if original is None or explained == 0.0 else (user_action != original).any(-1)
         if changed is not None and changed.any():  # `explained_by_restoration`: returned as restored
@@ -275,5 +280,4 @@ def adaptive_act(call: GraphCall, table: AdaptiveTable, state: np.ndarray, user_
     return out, alpha
 
 
-__all__ = ["AdaptiveTable", "ErrorMemory", "GraphCall", "RuleMemory", "adaptive_act", "adjusted_sigma", "fresh_floor", "fresh_noise",
-           "without_own_error"]
+__all__ = ["AdaptiveTable", "ErrorMemory", "GraphCall", "RuleMemory", "adaptive_act", "fresh_floor", "fresh_noise", "without_own_error"]
