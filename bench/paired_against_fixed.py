@@ -3,7 +3,9 @@
 The fixed copilot runs by the protocol itself (`python -m csa_lightning evaluate --config conf/<task>.yaml --copilots csa
 --out_dir runs/<task>/eval_fixed`); its units (`<out_dir>/units/*.json`, `evaluation.unit_store`) hold each episode's
 outcome, on the same episodes as the variants' rows (the protocol's own units). Per pilot: the alpha with the best
-selection success (ties: the smallest), then each variant's paired difference on the reported episodes. For example:
+selection success (ties: the smallest), then each variant's paired difference on the reported episodes, and the action
+deviation of both (the issue's fidelity target: no worse than the fixed copilot's; the mean over seeds of each seed's
+mean, as `bench/rule_variants.py` writes it). For example:
 
     python bench/paired_against_fixed.py runs/peg/eval_fixed peg_rows.jsonl 'rule;with:error_memory=0.5,fresh_floor=0.2'
 """
@@ -15,18 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
+from csa_lightning.evaluation.rollout import RolloutResult
 from csa_lightning.evaluation.stats import paired_difference_ci
 from csa_lightning.evaluation.unit_store import result_from_dict
 
 
-def fixed_units(out_dir: Path, copilot: str = "csa") -> dict[tuple[str, float, str, int], np.ndarray]:
-    """(pilot, alpha, split, seed) -> success per episode, of `copilot`'s kept units."""
+def fixed_units(out_dir: Path, copilot: str = "csa") -> dict[tuple[str, float, str, int], RolloutResult]:
+    """(pilot, alpha, split, seed) -> the result of `copilot`'s kept unit."""
     units = {}
     for path in sorted((out_dir / "units").glob("*.json")):
         stored = json.loads(path.read_text())
         key = stored["key"]
         if key["copilot"] == copilot:
-            units[(key["pilot"], key["alpha"], key["split"], key["seed"])] = result_from_dict(stored["result"]).success.astype(float)
+            units[(key["pilot"], key["alpha"], key["split"], key["seed"])] = result_from_dict(stored["result"])
     return units
 
 
@@ -46,20 +49,23 @@ def main() -> None:
                 rows[(r["variant"], r["pilot"])] = r
     for pilot in sorted({k[0] for k in units}):
         selection: dict[float, list[float]] = {}
-        for (p_, alpha, split, _), success in units.items():
+        for (p_, alpha, split, _), result in units.items():
             if p_ == pilot and split == "selection":
-                selection.setdefault(alpha, []).append(float(success.mean()))
+                selection.setdefault(alpha, []).append(float(result.success.mean()))
         if not selection:
             continue
         best = max(sorted(selection), key=lambda alpha: np.mean(selection[alpha]))
         seeds = sorted(k[3] for k in units if k[0] == pilot and k[1] == best and k[2] == "report")
-        fixed = [units[(pilot, best, "report", s)].tolist() for s in seeds]
+        reported = [units[(pilot, best, "report", s)] for s in seeds]
+        fixed = [r.success.astype(float).tolist() for r in reported]
         out = {"pilot": pilot, "alpha": best, "fixed": float(np.mean(fixed)) * 100, "seeds": len(seeds),
+               "fixed_deviation": float(np.mean([r.action_deviation.mean() for r in reported])),
                "selection": {str(k): float(np.mean(v)) * 100 for k, v in sorted(selection.items())}}
         for variant in a.variants.split(";"):
             row = rows.get((variant, pilot))
             if row is not None and len(row["per_episode"]) == len(fixed):
-                out[variant] = {"success": row["success"], "vs_fixed": paired_difference_ci(row["per_episode"], fixed)}
+                out[variant] = {"success": row["success"], "deviation": row["deviation"],
+                                "vs_fixed": paired_difference_ci(row["per_episode"], fixed)}
         print(json.dumps(out))
 
 
