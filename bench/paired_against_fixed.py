@@ -2,8 +2,8 @@
 
 The fixed copilot runs by the protocol itself (`python -m csa_lightning evaluate --config conf/<task>.yaml --copilots csa
 --out_dir runs/<task>/eval_fixed`); its units (`<out_dir>/units/*.json`, `evaluation.unit_store`) hold each episode's
-outcome, on the same episodes as the variants' rows (the protocol's own units). Per pilot: the alpha with the best
-selection success (ties: the smallest), then each variant's paired difference on the reported episodes, and the action
+outcome, on the same episodes as the variants' rows (the protocol's own units). Per pilot: the alpha the protocol selects
+from those units' selection seeds (`protocol.select_best_alpha`), then each variant's paired difference on the reported episodes, and the action
 deviation of both (the issue's fidelity target: no worse than the fixed copilot's; the mean over seeds of each seed's
 mean, as `bench/rule_variants.py` writes it). For example:
 
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from csa_lightning.evaluation.protocol import select_best_alpha
 from csa_lightning.evaluation.rollout import RolloutResult
 from csa_lightning.evaluation.stats import paired_difference_ci
 from csa_lightning.evaluation.unit_store import result_from_dict
@@ -47,20 +48,22 @@ def main() -> None:
             r = json.loads(line)
             if r["split"] == "report" and r["dagger"] == (a.copilot == "csa-dagger"):
                 rows[(r["variant"], r["pilot"])] = r
-    for pilot in sorted({k[0] for k in units}):
-        selection: dict[float, list[float]] = {}
-        for (p_, alpha, split, _), result in units.items():
-            if p_ == pilot and split == "selection":
-                selection.setdefault(alpha, []).append(float(result.success.mean()))
-        if not selection:
-            continue
-        best = max(sorted(selection), key=lambda alpha: np.mean(selection[alpha]))
+    selection: dict[tuple[str, float], list[RolloutResult]] = {}
+    for (pilot, alpha, split, _), result in units.items():
+        if split == "selection":
+            selection.setdefault((pilot, alpha), []).append(result)
+    rates = {cell: (np.mean([r.success.mean() for r in rs]) * 100, np.mean([r.crash.mean() for r in rs]) * 100)
+             for cell, rs in selection.items()}  # mean over seeds of each seed's rate, as the protocol's rows
+    chosen = select_best_alpha({"pilot": pilot, "copilot": a.copilot, "alpha": alpha, "success_mean": success, "crash_mean": crash}
+                               for (pilot, alpha), (success, crash) in rates.items())
+    for pilot in sorted(chosen):
+        best = chosen[pilot][a.copilot]
         seeds = sorted(k[3] for k in units if k[0] == pilot and k[1] == best and k[2] == "report")
         reported = [units[(pilot, best, "report", s)] for s in seeds]
         fixed = [r.success.astype(float).tolist() for r in reported]
         out = {"pilot": pilot, "alpha": best, "fixed": float(np.mean(fixed)) * 100, "seeds": len(seeds),
                "fixed_deviation": float(np.mean([r.action_deviation.mean() for r in reported])),
-               "selection": {str(k): float(np.mean(v)) * 100 for k, v in sorted(selection.items())}}
+               "selection": {str(alpha): float(rates[(p_, alpha)][0]) for p_, alpha in sorted(rates) if p_ == pilot}}
         for variant in a.variants.split(";"):
             row = rows.get((variant, pilot))
             if row is not None and len(row["per_episode"]) == len(fixed):
