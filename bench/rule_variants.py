@@ -16,6 +16,7 @@ A variant is "B/T" (bulk part / tail part; "X" means X/X). Bulk: sigma_hat <= --
   medonly     map(running median sigma_hat)
   sel=<r>[:a] max(rule, a or 0.2) where the error memory's e2 <= r * sigma_hat^2, else the rule
               (sel=0.5 is the package's `--adaptive_rule fresh_floor=0.2`, episode for episode)
+  pin=<r>[:a] a or 0.2 where the error memory's e2 <= r * sigma_hat^2 (as sel=, the rows above a lowered too), else the rule
   fixed=<a>   (whole variant) the plan's fixed copilot (csa / csa-dagger) at alpha a, on the same units
   with:<overrides>  (whole variant) the package's adaptive copilot under `--adaptive_rule <overrides>`
               (e.g. with:error_memory=0.5,fresh_floor=0.2), on the same units
@@ -63,10 +64,11 @@ class RuleVariant(AdaptiveCSACopilot):
         return level_alpha(sigma.float(), *lookups[gain], 1.0)
 
     def _part(self, part: str, base: torch.Tensor, sigma: torch.Tensor, med: torch.Tensor) -> torch.Tensor:
-        if part.startswith("sel="):  # floor 0.2 where the memory's e2 is at most r * sigma_hat^2 (mostly fresh noise)
-            r, _, a = part[4:].partition(":")
+        if part.startswith(("sel=", "pin=")):  # where the memory's e2 is at most r * sigma_hat^2 (mostly fresh noise):
+            r, _, a = part[4:].partition(":")  # sel= floors those rows at a (0.2), pin= sets them to a (lowering some)
             fresh = torch.from_numpy(fresh_noise(sigma.cpu().numpy(), self._e2.numpy(), float(r)))
-            return torch.where(fresh, base.clamp(min=float(a or 0.2)), base)
+            level = float(a or 0.2)
+            return torch.where(fresh, base.clamp(min=level) if part.startswith("sel=") else torch.full_like(base, level), base)
         if part == "rule":
             return base
         if part.startswith("g="):
@@ -83,7 +85,7 @@ class RuleVariant(AdaptiveCSACopilot):
     def choose_alpha(self, state, user_action, cap, intent=None) -> AlphaChoice:
         choice = super().choose_alpha(state, user_action, cap, intent)
         sigma, base = choice.sigma_hat, choice.alpha
-        if "sel=" in self.variant:  # the memory follows every step of an episode (a variant holds for a whole unit)
+        if "sel=" in self.variant or "pin=" in self.variant:  # the memory follows every step (a variant holds for a whole unit)
             ua = user_action if choice.restored is None else choice.restored
             disp = ((ua - choice.probe) * self._scale).cpu().numpy()
             self._e2 = torch.from_numpy(self._mem.update(disp, user_action.cpu().numpy(), self._episode_rows)).double()
