@@ -37,7 +37,7 @@ from csa_lightning.copilots.adaptive_rule import AdaptiveRule
 from csa_lightning.evaluation.protocol import Unit, UnitRunner
 from csa_lightning.evaluation.stats import paired_difference_ci
 from csa_lightning.pipeline import Pipeline
-from csa_lightning.runtime.adaptive import ErrorMemory, fresh_noise
+from csa_lightning.runtime.adaptive import ErrorMemory, fresh_floor, fresh_noise
 
 SELECTOR_MEMORY = 0.5  # the error memory's weight for `sel=` (the study value of `--adaptive_rule error_memory=0.5`)
 
@@ -66,9 +66,11 @@ class RuleVariant(AdaptiveCSACopilot):
     def _part(self, part: str, base: torch.Tensor, sigma: torch.Tensor, med: torch.Tensor) -> torch.Tensor:
         if part.startswith(("sel=", "pin=")):  # where the memory's e2 is at most r * sigma_hat^2 (mostly fresh noise):
             r, _, a = part[4:].partition(":")  # sel= floors those rows at a (0.2), pin= sets them to a (lowering some)
-            fresh = torch.from_numpy(fresh_noise(sigma.cpu().numpy(), self._e2.numpy(), float(r)))
+            fresh = fresh_noise(sigma.cpu().numpy(), self._e2.numpy(), float(r))
             level = float(a or 0.2)
-            return torch.where(fresh, base.clamp(min=level) if part.startswith("sel=") else torch.full_like(base, level), base)
+            if part.startswith("sel="):  # the package's own floor (`runtime.adaptive.fresh_floor`); the cap comes after
+                return torch.from_numpy(fresh_floor(base.cpu().numpy(), fresh, level, 1.0)).to(base)
+            return torch.where(torch.from_numpy(fresh), torch.full_like(base, level), base)
         if part == "rule":
             return base
         if part.startswith("g="):
@@ -85,7 +87,7 @@ class RuleVariant(AdaptiveCSACopilot):
     def choose_alpha(self, state, user_action, cap, intent=None) -> AlphaChoice:
         choice = super().choose_alpha(state, user_action, cap, intent)
         sigma, base = choice.sigma_hat, choice.alpha
-        if "sel=" in self.variant or "pin=" in self.variant:  # the memory follows every step (a variant holds for a whole unit)
+        if any(p in self.variant for p in ("sel=", "pin=")):  # the memory follows every step (a variant holds for a whole unit)
             ua = user_action if choice.restored is None else choice.restored
             disp = ((ua - choice.probe) * self._scale).cpu().numpy()
             self._e2 = torch.from_numpy(self._mem.update(disp, user_action.cpu().numpy(), self._episode_rows)).double()
